@@ -1,0 +1,88 @@
+"""Plain geometry on triangle surfaces: arrays in, arrays out.
+
+``V : (n, 3) float`` vertex positions, ``F : (m, 3) int`` faces (counter-clockwise seen from
+outside for an outward mesh).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def face_corners(V: np.ndarray, F: np.ndarray):
+    """The three corner arrays ``(m, 3)`` of every face."""
+    return V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+
+
+def face_area_vectors(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """``(m, 3)``: face normal times face area (half the edge cross product)."""
+    a, b, c = face_corners(V, F)
+    return 0.5 * np.cross(b - a, c - a)
+
+
+def signed_volume(V: np.ndarray, F: np.ndarray) -> float:
+    """Enclosed volume by the divergence theorem; positive for an outward closed mesh.
+
+    A unit right tetrahedron gives 1/6, and the sign flips with the orientation.
+    """
+    a, b, c = face_corners(V, F)
+    return float(np.einsum("ij,ij->", a, np.cross(b, c)) / 6.0)
+
+
+def volume_gradient(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """``(n, 3)``: the exact gradient dV/dx_i of :func:`signed_volume`.
+
+    For face (i, j, k) the term ``x_i · (x_j × x_k) / 6`` contributes ``x_j × x_k / 6`` to
+    vertex i (and cyclically); on a closed mesh this equals a third of the area-weighted normal.
+    """
+    a, b, c = face_corners(V, F)
+    g = np.zeros_like(V, dtype=float)
+    np.add.at(g, F[:, 0], np.cross(b, c))
+    np.add.at(g, F[:, 1], np.cross(c, a))
+    np.add.at(g, F[:, 2], np.cross(a, b))
+    return g / 6.0
+
+
+def scatter_faces_to_vertices(F: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Sum a per-face value (``(m,)`` or ``(m, k)``) into each of the face's three vertices."""
+    values = np.asarray(values, dtype=float)
+    out = np.zeros((n,) + values.shape[1:])
+    for corner in range(3):
+        if values.ndim == 1:
+            out += np.bincount(F[:, corner], weights=values, minlength=n)
+        else:
+            for k in range(values.shape[1]):
+                out[:, k] += np.bincount(F[:, corner], weights=values[:, k], minlength=n)
+    return out
+
+
+def triangle_quality(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """``(m,)`` shape quality ``4√3·area / Σ edge²``: 1 for equilateral, 0 for degenerate."""
+    a, b, c = face_corners(V, F)
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    edge2 = (
+        np.einsum("ij,ij->i", b - a, b - a)
+        + np.einsum("ij,ij->i", c - b, c - b)
+        + np.einsum("ij,ij->i", a - c, a - c)
+    )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = 4.0 * np.sqrt(3.0) * area / edge2
+    return np.nan_to_num(q, nan=0.0)
+
+
+def cubic_volume_coefficients(V0: np.ndarray, W: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Coefficients ``c`` with ``volume(V0 + s·W) = c[0] + c[1] s + c[2] s² + c[3] s³``.
+
+    Every vertex moves linearly in the one scalar s, and each face's volume term is a triple
+    product of three such points, so the enclosed volume is exactly a cubic in s.
+    """
+    a, b, c = face_corners(V0, F)
+    da, db, dc = face_corners(W, F)
+
+    def triple(x, y, z):
+        return float(np.einsum("ij,ij->", x, np.cross(y, z)))
+
+    c0 = triple(a, b, c)
+    c1 = triple(da, b, c) + triple(a, db, c) + triple(a, b, dc)
+    c2 = triple(da, db, c) + triple(da, b, dc) + triple(a, db, dc)
+    c3 = triple(da, db, dc)
+    return np.array([c0, c1, c2, c3]) / 6.0

@@ -1,0 +1,103 @@
+"""Counting the arithmetic of a per-frame update: a counting array via ``__array_ufunc__``.
+
+A method exposes its per-frame update as a plain function of arrays
+(:meth:`lungbench.method.Method.frame_update_for_counting`); running it on
+:class:`CountingArray` inputs executes the *same code* with NumPy while every arithmetic ufunc
+call adds to the counts. Two conventions are reported:
+
+* ``flops``: scalar operations (+ − × ÷, and one per sqrt/exp/...): the number of output
+  elements of every arithmetic ufunc call;
+* ``vector_ops``: a 3- or 4-vector operation counts once (how the paper's "3 vs 81" reads):
+  the number of output elements divided by the trailing length when that is 3 or 4.
+
+Divided by the vertex count these give operations per vertex.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+ARITHMETIC = {
+    np.add, np.subtract, np.multiply, np.divide, np.true_divide, np.negative, np.reciprocal,
+    np.sqrt, np.exp, np.log, np.power, np.square, np.abs, np.absolute, np.fmax, np.fmin,
+    np.maximum, np.minimum, np.cos, np.sin, np.arctan2, np.floor_divide,
+}
+
+
+@dataclass
+class OpCounts:
+    flops: int = 0
+    vector_ops: int = 0
+    by_ufunc: Counter = field(default_factory=Counter)
+
+    def record(self, ufunc, result: np.ndarray, reduced: int | None = None) -> None:
+        size = int(np.size(result)) if reduced is None else reduced
+        shape = np.shape(result)
+        width = shape[-1] if len(shape) >= 2 and shape[-1] in (3, 4) else 1
+        self.flops += size
+        self.vector_ops += size // width
+        self.by_ufunc[ufunc.__name__] += size
+
+    def per_vertex(self, n: int) -> dict:
+        return {"flops": self.flops / n, "vector_ops": self.vector_ops / n}
+
+
+def _unwrap(x):
+    return x.array if isinstance(x, CountingArray) else x
+
+
+class CountingArray(np.lib.mixins.NDArrayOperatorsMixin):
+    """An ndarray stand-in that counts the arithmetic done on it."""
+
+    def __init__(self, array, counts: OpCounts):
+        self.array = np.asarray(array)
+        self.counts = counts
+
+    # array-like surface
+    shape = property(lambda self: self.array.shape)
+    ndim = property(lambda self: self.array.ndim)
+    dtype = property(lambda self: self.array.dtype)
+    size = property(lambda self: self.array.size)
+
+    def __len__(self):
+        return len(self.array)
+
+    def __getitem__(self, key):
+        return CountingArray(self.array[_unwrap(key)], self.counts)
+
+    def reshape(self, *shape):
+        return CountingArray(self.array.reshape(*shape), self.counts)
+
+    def __array__(self, dtype=None, copy=None):
+        return self.array if dtype is None else self.array.astype(dtype)
+
+    def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
+        args = [_unwrap(x) for x in inputs]
+        if "out" in kwargs:
+            kwargs["out"] = tuple(_unwrap(x) for x in kwargs["out"])
+        result = getattr(ufunc, method)(*args, **kwargs)
+        if ufunc in ARITHMETIC:
+            if method == "__call__":
+                self.counts.record(ufunc, result)
+            elif method == "reduce":
+                self.counts.record(ufunc, result, reduced=int(np.size(args[0]) - np.size(result)))
+        if isinstance(result, np.ndarray):
+            return CountingArray(result, self.counts)
+        return result
+
+
+def count_ops(function, args: tuple, n_vertices: int) -> dict:
+    """Run ``function(*args)`` with every ndarray argument counting; ops per vertex, both
+    conventions, and the raw totals."""
+    counts = OpCounts()
+    wrapped = tuple(CountingArray(a, counts) if isinstance(a, np.ndarray) else a for a in args)
+    result = function(*wrapped)
+    return {
+        "flops_per_vertex": counts.flops / n_vertices,
+        "vector_ops_per_vertex": counts.vector_ops / n_vertices,
+        "flops": counts.flops,
+        "vector_ops": counts.vector_ops,
+        "result": _unwrap(result),
+    }

@@ -1,0 +1,200 @@
+"""Physiology: posture, the initial strain (compliance) curve of the paper's Table 3, and the
+pathology modifiers that scale it.
+
+Every method derives its stiffness or compliance from the one field computed here — that is
+what makes the comparison fair.
+
+Facts used (textbook respiratory physiology): in the upright posture the pleural pressure rises
+by about 0.25 cmH2O per cm of height from apex (about -10 cmH2O at FRC) to base (about
+-2.5 cmH2O), so the apical alveoli are pre-expanded and the basal ones are the most compliant;
+lying down, the gradient turns with gravity and is about half as steep.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import UserError
+from .mesh import Mesh
+
+#: posture -> unit gravity direction (RAS: +x patient right, +y anterior, +z superior)
+GRAVITY = {
+    "upright": np.array([0.0, 0.0, -1.0]),  # the base is dependent
+    "supine": np.array([0.0, -1.0, 0.0]),  # lying on the back: the dorsal side
+    "prone": np.array([0.0, 1.0, 0.0]),  # lying on the front: the ventral side
+    "lateral": np.array([1.0, 0.0, 0.0]),  # right lateral decubitus: the right side down
+}
+POSTURES = tuple(GRAVITY)
+
+#: the paper's Table 3: (distance ratio r, initial strain)
+TABLE3 = ((0.0, 0.4), (0.5, 0.2), (1.0, 0.075))
+
+_EXP_RATE = 2.0 * math.log(2.0)  # 0.4 -> 0.2 over r in [0, 0.5]
+_GAUSS_VAR = 0.125 / math.log(0.2 / 0.075)  # 0.2 -> 0.075 over r in [0.5, 1]
+
+
+def strain_curve(r) -> np.ndarray:
+    """Initial strain at distance ratio ``r`` in [0, 1] from the most compliant region.
+
+    The paper's "sigmoid" is an exponential up to the mid point and a Gaussian after it. We use
+    ``0.4·exp(-2 ln2 · r)`` on [0, 0.5] and ``0.2·exp(-(r - 0.5)² / (2σ²))`` on [0.5, 1] with
+    ``σ² = 0.125 / ln(0.2/0.075)``: it passes exactly through Table 3's (0, 0.4), (0.5, 0.2),
+    (1, 0.075), is continuous, and strictly decreasing (its slope is 0 only at r = 0.5).
+    """
+    r = np.clip(np.asarray(r, dtype=float), 0.0, 1.0)
+    return np.where(
+        r <= 0.5,
+        0.4 * np.exp(-_EXP_RATE * r),
+        0.2 * np.exp(-((r - 0.5) ** 2) / (2.0 * _GAUSS_VAR)),
+    )
+
+
+# ---- pathology modifiers ------------------------------------------------------------------
+MODIFIER_KINDS = ("ball", "height_band")
+
+
+@dataclass(frozen=True)
+class Modifier:
+    """A compliance factor over a region of each lung.
+
+    ``ball``: vertices within ``radius_mm`` of a point given in the lung's bounding box
+    (``center`` in [0, 1]³), smoothed over ``edge_mm``. ``height_band``: vertices whose height
+    along the posture's vertical (0 = most dependent, 1 = least) lies in ``[low, high]``,
+    smoothed over ``edge`` (a fraction of the height).
+    """
+
+    kind: str
+    factor: float
+    center: tuple = (0.5, 0.5, 0.5)
+    radius_mm: float = 30.0
+    edge_mm: float = 5.0
+    low: float = 0.0
+    high: float = 1.0
+    edge: float = 0.05
+
+    def __post_init__(self):
+        if self.kind not in MODIFIER_KINDS:
+            raise UserError(f"unknown modifier kind {self.kind!r}; valid: {', '.join(MODIFIER_KINDS)}")
+        if not self.factor > 0:
+            raise UserError(f"modifier factor must be > 0 (use e.g. 0.01 for almost no expansion); got {self.factor}")
+
+    def weight(self, x: np.ndarray, height: np.ndarray) -> np.ndarray:
+        """``(n,)`` in [0, 1]: how much of the factor applies at each vertex."""
+        if self.kind == "ball":
+            lo, hi = x.min(axis=0), x.max(axis=0)
+            c = lo + np.asarray(self.center, dtype=float) * (hi - lo)
+            d = np.linalg.norm(x - c, axis=1)
+            return _smoothstep((self.radius_mm + self.edge_mm - d) / (2 * self.edge_mm))
+        inside_low = _smoothstep((height - self.low) / self.edge + 0.5)
+        inside_high = _smoothstep((self.high - height) / self.edge + 0.5)
+        return inside_low * inside_high
+
+    def apply(self, x: np.ndarray, height: np.ndarray) -> np.ndarray:
+        """``(n,)`` multiplicative compliance factor (geometric blend at the edge)."""
+        return self.factor ** self.weight(x, height)
+
+
+def _smoothstep(t):
+    t = np.clip(t, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A posture and pathology: everything physiological a method gets to know."""
+
+    name: str
+    posture: str = "upright"
+    description: str = ""
+    modifiers: tuple = ()
+    band_fraction: float = 0.15  # the most dependent band: this fraction of the vertical extent
+    schedule: str | None = None  # a scenario may suggest its own schedule (e.g. emphysema)
+
+    def __post_init__(self):
+        if self.posture not in GRAVITY:
+            raise UserError(f"unknown posture {self.posture!r}; valid postures: {', '.join(POSTURES)}")
+        if not 0.0 < self.band_fraction <= 1.0:
+            raise UserError(f"band_fraction must be in (0, 1]; got {self.band_fraction}")
+
+    @property
+    def gravity(self) -> np.ndarray:
+        return GRAVITY[self.posture]
+
+    def with_modifier_factor(self, factor: float) -> "Scenario":
+        """The same scenario with every modifier's factor replaced (for sweeps)."""
+        mods = tuple(Modifier(**{**m.__dict__, "factor": factor}) for m in self.modifiers)
+        return Scenario(self.name, self.posture, self.description, mods, self.band_fraction, self.schedule)
+
+    def fields(self, mesh: Mesh) -> "ScenarioFields":
+        return compute_fields(mesh, self)
+
+
+@dataclass
+class ScenarioFields:
+    """Per-vertex physiology of one (mesh, scenario).
+
+    Attributes
+    ----------
+    initial_strain : (n,) float
+        The paper's initial strain S (Table 3 curve of the distance ratio), before pathology.
+    compliance : (n,) float
+        ``initial_strain`` times the pathology factor: what every method consumes.
+    distance_ratio : (n,) float
+        ``r = |x - c| / max |x - c|`` per lung, c the centroid of the most dependent band.
+    height : (n,) float
+        Height against gravity per lung, 0 at the most dependent vertex, 1 at the least.
+    dependent_band, nondependent_band : (n,) bool
+        The lowest / highest ``band_fraction`` of each lung along gravity.
+    max_deformation_centroid : (k, 3) float
+        c for each lung (component).
+    """
+
+    initial_strain: np.ndarray
+    compliance: np.ndarray
+    pathology_factor: np.ndarray
+    distance_ratio: np.ndarray
+    height: np.ndarray
+    dependent_band: np.ndarray
+    nondependent_band: np.ndarray
+    max_deformation_centroid: np.ndarray
+    gravity: np.ndarray = field(default_factory=lambda: GRAVITY["upright"])
+
+
+def compute_fields(mesh: Mesh, scenario: Scenario) -> ScenarioFields:
+    """Initial strain and compliance for every vertex, each lung (component) on its own."""
+    x = mesh.vertices
+    n = mesh.n_vertices
+    g = scenario.gravity
+    r = np.zeros(n)
+    height = np.zeros(n)
+    centroids = []
+    for label in range(mesh.n_components):
+        idx = np.flatnonzero(mesh.components == label)
+        depth = x[idx] @ g  # larger = more dependent
+        extent = depth.max() - depth.min()
+        h = (depth.max() - depth) / extent if extent > 0 else np.zeros(len(idx))
+        band = h <= scenario.band_fraction
+        c = x[idx][band].mean(axis=0)
+        d = np.linalg.norm(x[idx] - c, axis=1)
+        r[idx] = d / d.max() if d.max() > 0 else 0.0
+        height[idx] = h
+        centroids.append(c)
+    strain = strain_curve(r)
+    factor = np.ones(n)
+    for m in scenario.modifiers:
+        for label in range(mesh.n_components):
+            idx = np.flatnonzero(mesh.components == label)
+            factor[idx] *= m.apply(x[idx], height[idx])
+    return ScenarioFields(
+        initial_strain=strain,
+        compliance=strain * factor,
+        pathology_factor=factor,
+        distance_ratio=r,
+        height=height,
+        dependent_band=height <= scenario.band_fraction,
+        nondependent_band=height >= 1.0 - scenario.band_fraction,
+        max_deformation_centroid=np.array(centroids),
+        gravity=g,
+    )

@@ -1,0 +1,80 @@
+"""Volume control for motions that are linear in one scalar: ``x(s) = x0 + s·w``.
+
+Every vertex moves linearly in s, so the enclosed volume is exactly a cubic polynomial in s
+(:func:`lungbench.geometry.cubic_volume_coefficients`). Its four coefficients are computed
+once; then a frame solves the cubic for s (``exact``), or takes the paper's incremental steps
+(``sav``: each step's increment of s is the step's volume increment over the current
+shot-weighted surface area ``dV/ds``). Southwell, NURBS and FEM all share this code.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import NumericalFailure
+from .geometry import cubic_volume_coefficients
+
+VOLUME_CONTROLS = ("exact", "sav")
+
+
+class CubicVolumeControl:
+    """Maps a target volume to the motion scalar s.
+
+    Parameters
+    ----------
+    rest_positions : (n, 3) float
+    velocity : (n, 3) float
+        ``w``, the displacement per unit s (the paper's ``Shot[i]·Normal[i]``).
+    faces : (m, 3) int
+    mode : {"exact", "sav"}
+    """
+
+    def __init__(self, rest_positions, velocity, faces, mode: str = "exact"):
+        if mode not in VOLUME_CONTROLS:
+            raise ValueError(f"unknown volume control {mode!r}; valid: {', '.join(VOLUME_CONTROLS)}")
+        self.coefficients = cubic_volume_coefficients(rest_positions, velocity, faces)
+        self.mode = mode
+        self.rest_volume = float(self.coefficients[0])
+        self.rate = float(self.coefficients[1])  # dV/ds at rest
+        if not self.rate > 0:
+            raise NumericalFailure(
+                "the motion does not increase the volume (dV/ds <= 0 at rest); check the mesh "
+                "orientation and the motion directions"
+            )
+        self.s = 0.0
+        self._volume_reached = self.rest_volume  # sav: the target of the previous step
+
+    def volume(self, s: float) -> float:
+        c = self.coefficients
+        return float(c[0] + s * (c[1] + s * (c[2] + s * c[3])))
+
+    def slope(self, s: float) -> float:
+        """dV/ds: the shot-weighted surface area at s (the paper's SAV)."""
+        c = self.coefficients
+        return float(c[1] + s * (2.0 * c[2] + s * 3.0 * c[3]))
+
+    def solve(self, target_volume: float) -> float:
+        """The s of the branch through s = 0 whose volume is ``target_volume``."""
+        if self.mode == "sav":
+            self.s += (target_volume - self._volume_reached) / self.slope(self.s)
+            self._volume_reached = target_volume
+            if target_volume == self.rest_volume:
+                self.s = 0.0  # the rest volume is the rest mesh, exactly
+            return self.s
+        if target_volume == self.rest_volume:
+            self.s = 0.0
+            return 0.0
+        c = self.coefficients
+        roots = np.roots([c[3], c[2], c[1], c[0] - target_volume])
+        real = roots[np.abs(roots.imag) <= 1e-9 * max(1.0, np.abs(roots).max())].real
+        # the branch through s = 0: the real root nearest the previous s with a positive slope
+        good = [r for r in real if self.slope(r) > 0]
+        if not good:
+            raise NumericalFailure(
+                f"no volume-increasing motion reaches {target_volume / 1e3:.1f} mL "
+                "(the cubic volume has no root on the rising branch)"
+            )
+        s = min(good, key=lambda r: abs(r - self.s))
+        for _ in range(3):  # polish: Newton steps on the cubic
+            s -= (self.volume(s) - target_volume) / self.slope(s)
+        self.s = float(s)
+        return self.s
