@@ -11,6 +11,7 @@ lying down, the gradient turns with gravity and is about half as steep.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -111,10 +112,13 @@ class Scenario:
     modifiers: tuple = ()
     band_fraction: float = 0.15  # the most dependent band: this fraction of the vertical extent
     schedule: str | None = None  # a scenario may suggest its own schedule (e.g. emphysema)
+    compliance_scale: float = 1.0  # every compliance times this (stiffness sweeps: 10^-k)
 
     def __post_init__(self):
         if self.posture not in GRAVITY:
             raise UserError(f"unknown posture {self.posture!r}; valid postures: {', '.join(POSTURES)}")
+        if not self.compliance_scale > 0:
+            raise UserError(f"compliance_scale must be > 0; got {self.compliance_scale}")
         if not 0.0 < self.band_fraction <= 1.0:
             raise UserError(f"band_fraction must be in (0, 1]; got {self.band_fraction}")
 
@@ -122,10 +126,13 @@ class Scenario:
     def gravity(self) -> np.ndarray:
         return GRAVITY[self.posture]
 
-    def with_modifier_factor(self, factor: float) -> "Scenario":
-        """The same scenario with every modifier's factor replaced (for sweeps)."""
-        mods = tuple(Modifier(**{**m.__dict__, "factor": factor}) for m in self.modifiers)
-        return Scenario(self.name, self.posture, self.description, mods, self.band_fraction, self.schedule)
+    def replace(self, modifier_factor: float | None = None, compliance_scale: float | None = None) -> "Scenario":
+        """The same scenario with every modifier's factor and/or the global scale replaced."""
+        mods = self.modifiers
+        if modifier_factor is not None:
+            mods = tuple(Modifier(**{**m.__dict__, "factor": modifier_factor}) for m in mods)
+        scale = self.compliance_scale if compliance_scale is None else compliance_scale
+        return dataclasses.replace(self, modifiers=mods, compliance_scale=scale)
 
     def fields(self, mesh: Mesh) -> "ScenarioFields":
         return compute_fields(mesh, self)
@@ -182,7 +189,7 @@ def compute_fields(mesh: Mesh, scenario: Scenario) -> ScenarioFields:
         height[idx] = h
         centroids.append(c)
     strain = strain_curve(r)
-    factor = np.ones(n)
+    factor = np.full(n, scenario.compliance_scale)
     for m in scenario.modifiers:
         for label in range(mesh.n_components):
             idx = np.flatnonzero(mesh.components == label)

@@ -1,0 +1,185 @@
+"""Running one case × method: skip check, compile, timed prepare, timed frames, metrics.
+
+Only the method's own work is inside the timers: compilation (``compile``) and the metrics
+are outside. A run that fails — refused parameters, a numerical failure, a blow-up — is
+recorded with ``status`` and ``reason``; the other runs go on. Finished runs are cached by a key
+built from the content of the case (mesh bytes, scenario, schedule), the method and its
+parameters, and the source of the method's module and of the core, independent of order.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import inspect
+import json
+import logging
+import time
+import traceback
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from . import registry, scenarios
+from .errors import NumericalFailure, SkipRun, UserError
+from .loading import load_mesh
+from .metrics import frame_metrics
+from .results import RunCache
+from .schedules import ML, Schedule
+from .sysinfo import metadata
+
+log = logging.getLogger(__name__)
+
+#: core modules whose source is part of every run's cache key
+_CORE = ("geometry", "mesh", "phantom", "physiology", "schedules", "metrics", "runner", "loading",
+         "volume_control", "linear_motion", "shooting", "directions", "method")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run: a case (mesh, scenario, schedule) and a method with its parameters."""
+
+    mesh: str
+    method: str
+    params: dict = field(default_factory=dict)
+    scenario: str = "upright"
+    scenario_overrides: dict = field(default_factory=dict)  # modifier_factor, compliance_scale
+    schedule: dict = field(default_factory=lambda: {"name": "ramp"})
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@lru_cache(maxsize=8)
+def cached_mesh(ref: str):
+    return load_mesh(ref)
+
+
+@lru_cache(maxsize=None)
+def _source_hash(paths: tuple) -> str:
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(Path(p).read_bytes())
+    return h.hexdigest()
+
+
+def code_hash(method_cls) -> str:
+    here = Path(__file__).parent
+    files = [here / f"{m}.py" for m in _CORE]
+    files += sorted((here / "kernels").glob("*.py"))
+    files.append(Path(inspect.getsourcefile(method_cls)))
+    return _source_hash(tuple(str(f) for f in files))
+
+
+def run_key(spec: RunSpec) -> str:
+    mesh = cached_mesh(spec.mesh)
+    cls = registry.get(spec.method)
+    payload = json.dumps({"spec": spec.to_dict(), "mesh": mesh.content_hash}, sort_keys=True, default=str)
+    return hashlib.sha256((payload + code_hash(cls)).encode()).hexdigest()[:24]
+
+
+def build_scenario(spec: RunSpec):
+    return scenarios.get(spec.scenario).replace(**spec.scenario_overrides)
+
+
+def execute(spec: RunSpec, keep_positions: bool = False, on_frame=None) -> dict:
+    """Run ``spec``; returns ``{"summary": {...}, "frames": [...]}`` (never raises for a
+    failure inside the run — it lands in ``status``/``reason``)."""
+    mesh = cached_mesh(spec.mesh)
+    scenario = build_scenario(spec)
+    schedule = Schedule.from_params(**spec.schedule)
+    targets = schedule.targets(mesh.volume)
+    excursion = float(np.abs(targets - mesh.volume).max())
+    method = registry.create(spec.method, **spec.params)
+    summary = {
+        "label": method.label,
+        "method": spec.method,
+        "mesh": spec.mesh,
+        "n_vertices": mesh.n_vertices,
+        "scenario": spec.scenario,
+        **{f"scenario_{k}": v for k, v in spec.scenario_overrides.items()},
+        "schedule": schedule.name,
+        "rest_volume_ml": mesh.volume / ML,
+        "n_frames": len(targets),
+        **{f"param_{k}": v for k, v in method.params.items()},
+        **metadata(),
+    }
+    frames: list[dict] = []
+    skip, reason = method.skip(mesh, scenario)
+    if skip:
+        return {"summary": {**summary, "status": "skipped", "reason": reason}, "frames": frames}
+    fields = scenario.fields(mesh)
+    status, reason = "ok", ""
+    frame_s: list[float] = []
+    try:
+        method.compile()
+        t0 = time.perf_counter()
+        method.prepare(mesh, scenario)
+        summary["prepare_s"] = time.perf_counter() - t0
+        summary.update(method.stats())
+        for k, target in enumerate(targets):
+            t0 = time.perf_counter()
+            positions = method.frame(float(target))
+            frame_s.append(time.perf_counter() - t0)
+            row = {"frame": k, "time_s": schedule.times()[k], "frame_s": frame_s[-1]}
+            row.update(frame_metrics(mesh, fields, positions, float(target), excursion))
+            frames.append(row)
+            if on_frame is not None:
+                on_frame(k, positions, row)
+            if row["status"] != "ok":
+                status, reason = row["status"], f"{row['reason']} at frame {k}"
+                break
+    except SkipRun as exc:
+        status, reason = "skipped", str(exc)
+    except UserError as exc:
+        status, reason = "refused", str(exc)
+    except NumericalFailure as exc:
+        status, reason = "failed", str(exc)
+    except (FloatingPointError, np.linalg.LinAlgError, ArithmeticError) as exc:
+        status, reason = "failed", f"{type(exc).__name__}: {exc}"
+    except Exception as exc:  # noqa: BLE001 - a broken method must not stop the bench
+        log.debug("run %s crashed:\n%s", method.label, traceback.format_exc())
+        status, reason = "error", f"{type(exc).__name__}: {exc}"
+    summary["status"], summary["reason"] = status, reason
+    if frame_s:
+        summary["frame_median_s"] = float(np.median(frame_s))
+        summary["frame_p95_s"] = float(np.percentile(frame_s, 95))
+    ok = [f for f in frames if f.get("status") == "ok"]
+    if ok:
+        summary["max_volume_error"] = max(f["volume_error"] for f in ok)
+        summary["max_flipped_triangles"] = max(f["flipped_triangles"] for f in ok)
+        peak = max(ok, key=lambda f: f["target_volume_ml"])
+        for key in ("apex_base_ratio", "min_triangle_quality", "smoothness", "max_displacement_mm"):
+            summary[f"peak_{key}"] = peak[key]
+    return {"summary": summary, "frames": frames}
+
+
+def run_many(specs, cache_dir=None, progress=None) -> list[dict]:
+    """Execute every spec (reusing cached runs under ``cache_dir``); records in spec order."""
+    cache = RunCache(cache_dir) if cache_dir else None
+    records = []
+    for spec in specs:
+        key = run_key(spec)
+        record = cache.get(key) if cache else None
+        if record is None:
+            record = execute(spec)
+            record["summary"]["run_key"] = key
+            if cache:
+                cache.put(key, record)
+        records.append(record)
+        if progress is not None:
+            progress.update(1)
+    return records
+
+
+def flatten(records) -> tuple[list[dict], list[dict]]:
+    """``(summaries, frame rows)``; every frame row carries its run's label and case."""
+    summaries, frames = [], []
+    for r in records:
+        s = r["summary"]
+        summaries.append(s)
+        for f in r["frames"]:
+            frames.append({"label": s["label"], "method": s["method"], "mesh": s["mesh"],
+                           "scenario": s["scenario"], "schedule": s["schedule"], **f})
+    return summaries, frames
