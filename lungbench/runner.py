@@ -72,10 +72,11 @@ def code_hash(method_cls) -> str:
     return _source_hash(tuple(str(f) for f in files))
 
 
-def run_key(spec: RunSpec) -> str:
+def run_key(spec: RunSpec, capture_fields: bool = False) -> str:
     mesh = cached_mesh(spec.mesh)
     cls = registry.get(spec.method)
-    payload = json.dumps({"spec": spec.to_dict(), "mesh": mesh.content_hash}, sort_keys=True, default=str)
+    payload = json.dumps({"spec": spec.to_dict(), "mesh": mesh.content_hash, "fields": capture_fields},
+                         sort_keys=True, default=str)
     return hashlib.sha256((payload + code_hash(cls)).encode()).hexdigest()[:24]
 
 
@@ -83,9 +84,11 @@ def build_scenario(spec: RunSpec):
     return scenarios.get(spec.scenario).replace(**spec.scenario_overrides)
 
 
-def execute(spec: RunSpec, keep_positions: bool = False, on_frame=None) -> dict:
+def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
     """Run ``spec``; returns ``{"summary": {...}, "frames": [...]}`` (never raises for a
-    failure inside the run — it lands in ``status``/``reason``)."""
+    failure inside the run — it lands in ``status``/``reason``). With ``capture_fields`` the
+    method's own per-vertex fields (e.g. ``shot``) come back under ``"fields"`` as lists.
+    ``on_frame(k, positions, row)`` sees every frame (export)."""
     mesh = cached_mesh(spec.mesh)
     scenario = build_scenario(spec)
     schedule = Schedule.from_params(**spec.schedule)
@@ -111,6 +114,7 @@ def execute(spec: RunSpec, keep_positions: bool = False, on_frame=None) -> dict:
         return {"summary": {**summary, "status": "skipped", "reason": reason}, "frames": frames}
     fields = scenario.fields(mesh)
     status, reason = "ok", ""
+    captured = None
     frame_s: list[float] = []
     try:
         method.compile()
@@ -118,6 +122,8 @@ def execute(spec: RunSpec, keep_positions: bool = False, on_frame=None) -> dict:
         method.prepare(mesh, scenario)
         summary["prepare_s"] = time.perf_counter() - t0
         summary.update(method.stats())
+        if capture_fields:
+            captured = {k: np.asarray(v).tolist() for k, v in method.fields().items()}
         for k, target in enumerate(targets):
             t0 = time.perf_counter()
             positions = method.frame(float(target))
@@ -152,18 +158,21 @@ def execute(spec: RunSpec, keep_positions: bool = False, on_frame=None) -> dict:
         peak = max(ok, key=lambda f: f["target_volume_ml"])
         for key in ("apex_base_ratio", "min_triangle_quality", "smoothness", "max_displacement_mm"):
             summary[f"peak_{key}"] = peak[key]
-    return {"summary": summary, "frames": frames}
+    record = {"summary": summary, "frames": frames}
+    if captured is not None:
+        record["fields"] = captured
+    return record
 
 
-def run_many(specs, cache_dir=None, progress=None) -> list[dict]:
+def run_many(specs, cache_dir=None, progress=None, capture_fields: bool = False) -> list[dict]:
     """Execute every spec (reusing cached runs under ``cache_dir``); records in spec order."""
     cache = RunCache(cache_dir) if cache_dir else None
     records = []
     for spec in specs:
-        key = run_key(spec)
+        key = run_key(spec, capture_fields)
         record = cache.get(key) if cache else None
         if record is None:
-            record = execute(spec)
+            record = execute(spec, capture_fields=capture_fields)
             record["summary"]["run_key"] = key
             if cache:
                 cache.put(key, record)

@@ -63,6 +63,26 @@ class CubicVolumeControl:
         if target_volume == self.rest_volume:
             self.s = 0.0
             return 0.0
+        s = self._newton(target_volume, self.s)
+        if s is None:
+            s = self._roots(target_volume)
+        self.s = s
+        return s
+
+    def _newton(self, target_volume: float, s: float, steps: int = 30):
+        """Newton from the previous s on the rising branch; None if it leaves the branch."""
+        scale = abs(target_volume) * 1e-15
+        for _ in range(steps):
+            slope = self.slope(s)
+            if not slope > 0:
+                return None
+            miss = self.volume(s) - target_volume
+            s -= miss / slope
+            if abs(miss) <= scale:
+                return float(s)
+        return None
+
+    def _roots(self, target_volume: float) -> float:
         c = self.coefficients
         roots = np.roots([c[3], c[2], c[1], c[0] - target_volume])
         real = roots[np.abs(roots.imag) <= 1e-9 * max(1.0, np.abs(roots).max())].real
@@ -74,7 +94,5 @@ class CubicVolumeControl:
                 "(the cubic volume has no root on the rising branch)"
             )
         s = min(good, key=lambda r: abs(r - self.s))
-        for _ in range(3):  # polish: Newton steps on the cubic
-            s -= (self.volume(s) - target_volume) / self.slope(s)
-        self.s = float(s)
-        return self.s
+        polished = self._newton(target_volume, float(s), steps=5)
+        return float(s) if polished is None else polished

@@ -1,0 +1,30 @@
+# lungbench: `make bench` and `make test` work on a fresh clone (they set themselves up).
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: setup bench smoke bench-gpu test clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+bench: setup          ## every experiment on the embedded phantom (CPU), writes results/REPORT.md
+	$(VENV)/bin/lungbench bench --out results
+
+smoke: setup          ## the < 2 minute version, into out/smoke
+	$(VENV)/bin/lungbench bench --smoke --out out/smoke
+
+bench-gpu: setup      ## adds the CUDA runs into results/gpu (needs a CUDA GPU)
+	$(VENV)/bin/lungbench bench --gpu --out results
+
+test: setup           ## the test suite, including the smoke bench
+	$(PY) -m pytest -q
+
+clean:
+	rm -rf $(VENV) out build *.egg-info .pytest_cache .hypothesis results/runs

@@ -1,0 +1,41 @@
+"""``results/REPORT.md``: rebuilt from the saved rows alone (no experiment is re-run)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .errors import UserError
+from .results import atomic_write_text
+
+
+def write_report(folder: Path) -> Path:
+    from .bench import EXPERIMENTS, experiment
+
+    folder = Path(folder)
+    if not (folder / "metadata.json").exists():
+        raise UserError(f"{folder}: no metadata.json; run `lungbench bench --out {folder}` first")
+    meta = json.loads((folder / "metadata.json").read_text())
+    timings = json.loads((folder / "timings.json").read_text()) if (folder / "timings.json").exists() else {}
+    figures = folder / "figures"
+    parts = [
+        "# lungbench report",
+        "",
+        "Rebuilt from the saved result rows by `lungbench report` "
+        f"({'smoke run' if meta.get('smoke') else 'full bench'}).",
+        "",
+        "| run metadata | |",
+        "|---|---|",
+        *(f"| {k} | {v} |" for k, v in meta.items()),
+        "",
+    ]
+    if timings:
+        parts += ["Experiment wall times: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()), ""]
+    for name in EXPERIMENTS:
+        sub = folder / name
+        if not sub.is_dir() or not any(sub.glob("*.csv")):
+            continue
+        module = experiment(name)
+        parts += [f"## {module.TITLE} (`{name}`)", "", (module.__doc__ or "").strip(), "", module.report(sub, figures), ""]
+    path = folder / "REPORT.md"
+    atomic_write_text(path, "\n".join(parts))
+    return path

@@ -1,0 +1,47 @@
+"""The shared contract, run against every registered method with its default parameters."""
+import numpy as np
+import pytest
+
+from lungbench import registry, scenarios
+from lungbench.errors import UserError
+from lungbench.loading import load_mesh
+from lungbench.method import Method
+
+METHODS = sorted(registry.available())
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_method_contract(name):
+    cls = registry.get(name)
+    assert issubclass(cls, Method) and cls.name == name and cls.description
+    for key, values in cls.parameters.items():
+        assert isinstance(values, list) and values, key
+    mesh = load_mesh("phantom:255")
+    scenario = scenarios.get("upright")
+    runs = []
+    for _ in range(2):
+        m = cls()
+        skip, reason = m.skip(mesh, scenario)
+        if skip:
+            pytest.skip(reason)
+        m.compile()
+        m.prepare(mesh, scenario)
+        frames = [m.frame(mesh.volume * f).copy() for f in (1.0, 1.05, 1.15, 1.05, 1.0)]
+        runs.append(frames)
+        for x in frames:
+            assert x.shape == mesh.vertices.shape and np.all(np.isfinite(x))
+        assert np.array_equal(frames[0], mesh.vertices) and np.array_equal(frames[-1], mesh.vertices)
+        assert isinstance(m.stats(), dict)
+    for a, b in zip(*runs):  # deterministic
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_unknown_parameter_lists_valid(name):
+    with pytest.raises(UserError, match="valid:"):
+        registry.create(name, no_such_parameter=1)
+
+
+def test_unknown_method_lists_valid():
+    with pytest.raises(UserError, match="valid methods: .*southwell"):
+        registry.get("nope")

@@ -1,0 +1,59 @@
+import json
+
+import pytest
+
+from lungbench.config import validated
+from lungbench.errors import ConfigError
+from lungbench.runner import RunSpec, execute, run_key, run_many
+
+
+def test_cache_reuses_finished_runs(tmp_path):
+    spec = RunSpec("phantom:255", "southwell", {"solver": "direct"}, schedule={"name": "sine"})
+    first = run_many([spec], cache_dir=tmp_path)
+    files = list(tmp_path.glob("*.json"))
+    assert len(files) == 1
+    record = json.loads(files[0].read_text())
+    record["summary"]["marker"] = "from cache"
+    files[0].write_text(json.dumps(record))
+    again = run_many([spec], cache_dir=tmp_path)
+    assert again[0]["summary"]["marker"] == "from cache"
+    assert first[0]["summary"]["label"] == again[0]["summary"]["label"]
+
+
+def test_key_independent_of_parameter_order():
+    a = RunSpec("phantom:255", "southwell", {"solver": "direct", "rho": 0.8})
+    b = RunSpec("phantom:255", "southwell", {"rho": 0.8, "solver": "direct"})
+    c = RunSpec("phantom:255", "southwell", {"rho": 0.7, "solver": "direct"})
+    assert run_key(a) == run_key(b) != run_key(c)
+
+
+def test_failed_run_recorded_and_others_go_on(tmp_path):
+    bad = RunSpec("phantom:255", "southwell", {"transfer": "literal", "rho": 1.0})
+    good = RunSpec("phantom:255", "southwell", {"solver": "direct"})
+    records = run_many([bad, good], cache_dir=tmp_path)
+    assert records[0]["summary"]["status"] == "refused"
+    assert "converge" in records[0]["summary"]["reason"]
+    assert records[1]["summary"]["status"] == "ok"
+
+
+def test_run_rows_carry_timings_and_metadata():
+    s = execute(RunSpec("phantom:255", "southwell", {}))["summary"]
+    for key in ("prepare_s", "frame_median_s", "frame_p95_s", "git_sha", "numpy", "cpu", "solver_iterations"):
+        assert key in s
+
+
+def test_config_unknown_keys_listed():
+    defaults = {"mesh": "phantom:255", "sizes": [1, 2]}
+    with pytest.raises(ConfigError, match="unknown key.*mesh_size.*valid keys: mesh, sizes"):
+        validated({"mesh_size": 3}, defaults, "x.toml")
+    with pytest.raises(ConfigError, match="must be list"):
+        validated({"sizes": 3}, defaults, "x.toml")
+    assert validated({"smoke": {"sizes": [1]}}, defaults, "x.toml", smoke=True)["sizes"] == [1]
+
+
+def test_shipped_configs_validate():
+    from lungbench.bench import EXPERIMENTS, load_config
+
+    for name in EXPERIMENTS:
+        load_config(name, smoke=False)
+        load_config(name, smoke=True)

@@ -1,0 +1,90 @@
+import numpy as np
+import pytest
+
+from lungbench import scenarios, shooting
+from lungbench.errors import UserError
+from lungbench.loading import load_mesh
+
+CASES = [("phantom:255", "upright"), ("phantom:1000", "tumour"), ("phantom-left:1000", "supine")]
+
+
+def _system(ref, scenario, rho=0.9, reading="normalized"):
+    mesh = load_mesh(ref)
+    S = scenarios.get(scenario).fields(mesh).compliance
+    return mesh, S, shooting.transfer_matrix(mesh.adjacency, S, rho, reading)
+
+
+@pytest.mark.parametrize("ref, scenario", CASES)
+@pytest.mark.parametrize("solver", ["sequential", "parallel", "jacobi", "cg"])
+def test_solvers_agree_with_direct(ref, scenario, solver):
+    mesh, S, E = _system(ref, scenario)
+    tol = 1e-9
+    direct = shooting.solve_direct(E, strain=S, adjacency=mesh.adjacency)
+    assert direct.residual < 1e-12
+    if solver == "sequential":
+        r = shooting.solve_sequential(E, tol=tol)
+    elif solver == "parallel":
+        r = shooting.solve_parallel(E, tol=tol)
+    elif solver == "jacobi":
+        r = shooting.solve_jacobi(E, tol=tol)
+    else:
+        r = shooting.solve_cg(E, S, mesh.adjacency, tol=tol)
+    assert r.residual <= tol
+    # ||shot - shot*||_1 <= ||unshot||_1 / (1 - rho): a max-norm residual tol bounds the error
+    bound = tol * mesh.n_vertices / (1 - 0.9)
+    assert np.abs(r.shot - direct.shot).sum() <= bound
+    assert np.abs(r.shot - direct.shot).max() / direct.shot.max() < 1e-6
+
+
+def test_direct_unsymmetric_path_agrees():
+    mesh, S, E = _system("phantom:255", "upright")
+    a = shooting.solve_direct(E, strain=S, adjacency=mesh.adjacency)
+    b = shooting.solve_direct(E)  # plain spsolve of (I - E^T)
+    np.testing.assert_allclose(a.shot, b.shot, rtol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1e-1, 10.0, 1e3, 1e6])
+def test_shot_invariant_under_strain_scale(scale):
+    mesh, S, E = _system("phantom:1000", "upright")
+    ref = shooting.solve_direct(E, strain=S, adjacency=mesh.adjacency).shot
+    E2 = shooting.transfer_matrix(mesh.adjacency, S * scale, 0.9)
+    shot = shooting.solve_direct(E2, strain=S * scale, adjacency=mesh.adjacency).shot
+    assert np.abs(shot - ref).max() / ref.max() <= 1e-12
+
+
+def test_normalized_rows_sum_to_rho():
+    _, _, E = _system("phantom:255", "upright", rho=0.7)
+    np.testing.assert_allclose(np.asarray(E.sum(axis=1)).ravel(), 0.7, rtol=1e-14)
+    lo, hi = shooting.spectral_radius_bounds(E)
+    assert lo == pytest.approx(0.7) and hi == pytest.approx(0.7)
+
+
+def test_literal_undamped_reading_refused():
+    _, _, E = _system("phantom:1000", "upright", rho=1.0, reading="literal")
+    with pytest.raises(UserError, match="cannot be shown to converge"):
+        shooting.check_convergent(E, "literal", 1.0)
+
+
+def test_literal_damped_reading_converges():
+    mesh, S, E = _system("phantom:255", "upright", rho=0.8, reading="literal")
+    shooting.check_convergent(E, "literal", 0.8)
+    r = shooting.solve_sequential(E, tol=1e-10)
+    d = shooting.solve_direct(E, reading="literal")
+    assert np.abs(r.shot - d.shot).max() / d.shot.max() < 1e-7
+
+
+def test_stationary_limit_as_rho_to_one():
+    mesh, S, _ = _system("phantom:255", "upright")
+    limit = shooting.stationary_shot(mesh.adjacency, S)
+    limit /= limit.mean()
+    dist = []
+    for rho in (0.9, 0.99, 0.999, 0.9999):
+        E = shooting.transfer_matrix(mesh.adjacency, S, rho)
+        shot = shooting.solve_direct(E, strain=S, adjacency=mesh.adjacency).shot
+        dist.append(np.abs(shot / shot.mean() - limit).max())
+    assert all(b < a for a, b in zip(dist, dist[1:]))
+    assert dist[-1] < 1e-2
+
+
+def test_physical_rho():
+    assert shooting.physical_rho(1.0, 10.0) == pytest.approx(0.99)
