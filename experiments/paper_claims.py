@@ -22,7 +22,7 @@ from lungbench.timing import copy_baseline, time_calls
 NAME = "paper_claims"
 TITLE = "Paper claims"
 DEFAULTS = {
-    "frame_rate_sizes": [255, 1_000_000],
+    "frame_rate_sizes": [255, 1_000_000, 3_000_000],
     "frame_rate_solver": "cg",  # the shot field's solver for the frame-rate meshes (not timed)
     "picture_mesh": "phantom:4000",
     "picture_inhale_ml": 1000.0,

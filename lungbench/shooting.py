@@ -248,3 +248,18 @@ def solve_sequential(E: sp.csr_matrix, force: float = 1.0, tol: float = 1e-8, ma
     if residual > tol:
         raise NumericalFailure(f"sequential Southwell did not reach tol={tol} in {max_shots} shots (residual {residual:.2e})")
     return ShotResult(shot, "sequential", shots, work, residual, seconds, history)
+
+
+def solve(solver: str, E: sp.csr_matrix, strain, adjacency, tol: float = 1e-8, reading: str = "normalized") -> ShotResult:
+    """The shot field by the named solver (one of :data:`SOLVERS`), unit force f = 1."""
+    if solver == "sequential":
+        return solve_sequential(E, tol=tol)
+    if solver == "parallel":
+        return solve_parallel(E, tol=tol)
+    if solver == "jacobi":
+        return solve_jacobi(E, tol=tol)
+    if solver == "cg":
+        return solve_cg(E, strain, adjacency, tol=tol)
+    if solver == "direct":
+        return solve_direct(E, strain=strain, adjacency=adjacency, reading=reading)
+    raise UserError(f"unknown solver {solver!r}; valid solvers: {', '.join(SOLVERS)}")

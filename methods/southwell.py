@@ -58,7 +58,7 @@ class Southwell(Method):
             raise UserError(f"southwell: tol must be > 0; got {p['tol']}")
         if not p["diffusion_mm"] > 0:
             raise UserError(f"southwell: diffusion_mm must be > 0; got {p['diffusion_mm']}")
-        if p["solver"] in ("cg", "direct") and p["transfer"] == "literal" and p["solver"] == "cg":
+        if p["solver"] == "cg" and p["transfer"] == "literal":
             raise UserError("southwell: solver=cg needs transfer=normalized (a symmetrizable system)")
 
     def compile(self):
@@ -76,17 +76,7 @@ class Southwell(Method):
             rho = shooting.physical_rho(mesh.mean_edge_length, p["diffusion_mm"])
         E = shooting.transfer_matrix(mesh.adjacency, strain, rho, p["transfer"])
         self._spectral_bound = shooting.check_convergent(E, p["transfer"], rho)
-        solver, tol = p["solver"], p["tol"]
-        if solver == "sequential":
-            result = shooting.solve_sequential(E, tol=tol)
-        elif solver == "parallel":
-            result = shooting.solve_parallel(E, tol=tol)
-        elif solver == "jacobi":
-            result = shooting.solve_jacobi(E, tol=tol)
-        elif solver == "cg":
-            result = shooting.solve_cg(E, strain, mesh.adjacency, tol=tol)
-        else:
-            result = shooting.solve_direct(E, strain=strain, adjacency=mesh.adjacency, reading=p["transfer"])
+        result = shooting.solve(p["solver"], E, strain, mesh.adjacency, tol=p["tol"], reading=p["transfer"])
         self.rho = rho
         self.result = result
         self.shot = result.shot / result.shot.mean()  # the scale is absorbed by s

@@ -21,14 +21,7 @@ def test_solvers_agree_with_direct(ref, scenario, solver):
     tol = 1e-9
     direct = shooting.solve_direct(E, strain=S, adjacency=mesh.adjacency)
     assert direct.residual < 1e-12
-    if solver == "sequential":
-        r = shooting.solve_sequential(E, tol=tol)
-    elif solver == "parallel":
-        r = shooting.solve_parallel(E, tol=tol)
-    elif solver == "jacobi":
-        r = shooting.solve_jacobi(E, tol=tol)
-    else:
-        r = shooting.solve_cg(E, S, mesh.adjacency, tol=tol)
+    r = shooting.solve(solver, E, S, mesh.adjacency, tol=tol)
     assert r.residual <= tol
     # ||shot - shot*||_1 <= ||unshot||_1 / (1 - rho): a max-norm residual tol bounds the error
     bound = tol * mesh.n_vertices / (1 - 0.9)
