@@ -57,3 +57,16 @@ def test_shipped_configs_validate():
     for name in EXPERIMENTS:
         load_config(name, smoke=False)
         load_config(name, smoke=True)
+
+
+def test_every_subpackage_is_packaged():
+    """A regular (non-editable) install must ship every package folder."""
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    packaged = set(cfg["packages"])
+    found = {".".join(p.parent.relative_to(root).parts) for p in (root / "lungbench").rglob("__init__.py")}
+    assert found <= packaged, found - packaged
+    assert set(cfg["package-dir"].values()) >= {"methods", "experiments", "configs"}
