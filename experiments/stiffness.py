@@ -28,6 +28,11 @@ def steps(cfg):
     return len(cfg["compliance_scales"]) + len(cfg["tumour_stiffness"])
 
 
+def method_cases(cfg: dict) -> list[tuple[str, dict]]:
+    """The (method, params) pairs this experiment runs (the contract test runs each)."""
+    return [("southwell", dict(cfg["southwell_params"]))]
+
+
 def run(cfg: dict, out: Path, progress=None, cache_dir=None) -> None:
     sched = {"name": cfg["schedule"]}
     params = dict(cfg["southwell_params"])

@@ -15,17 +15,36 @@ from pathlib import Path
 from tqdm import tqdm
 
 from .config import builtin_config, validated
-from .errors import unknown_name
+from .errors import UserError, unknown_name
 from .results import write_json
-from .sysinfo import metadata
+from .sysinfo import gpu_name, metadata
 
-EXPERIMENTS = ("paper_claims", "convergence", "stiffness")
+EXPERIMENTS = ("paper_claims", "convergence", "stiffness", "scaling")
 
 
 def experiment(name: str):
     if name not in EXPERIMENTS:
         raise unknown_name("experiment", name, EXPERIMENTS)
     return importlib.import_module(f"lungbench.experiments.{name}")
+
+
+def gpu_experiments() -> tuple[str, ...]:
+    return tuple(n for n in EXPERIMENTS if "gpu" in inspect.signature(experiment(n).run).parameters)
+
+
+def _call(fn, *args, **optional):
+    """``fn(*args, **the optional keywords fn accepts)``; ``gpu`` is passed only when true."""
+    accepted = inspect.signature(fn).parameters
+    kwargs = {k: v for k, v in optional.items() if k in accepted and (k != "gpu" or v)}
+    return fn(*args, **kwargs)
+
+
+def require_cuda() -> None:
+    from .kernels.warp_runtime import warp
+
+    if not warp().is_cuda_available():
+        raise UserError("bench --gpu needs a CUDA device, and Warp finds none here; run it on a GPU machine "
+                        "(see README: GPU runs)")
 
 
 def load_config(name: str, smoke: bool) -> dict:
@@ -38,10 +57,21 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
 
     names = EXPERIMENTS if not only else tuple(n.strip() for n in only.split(",") if n.strip())
     modules = {n: experiment(n) for n in names}  # unknown names fail before any work
-    configs = {n: load_config(n, smoke) for n in names}
+    if gpu:  # the experiments with a CUDA part
+        modules = {n: m for n, m in modules.items() if "gpu" in inspect.signature(m.run).parameters}
+        if not modules:
+            raise UserError(f"none of {', '.join(names)} has a GPU part; GPU experiments: {', '.join(gpu_experiments())}")
+        require_cuda()
+    configs = {n: load_config(n, smoke) for n in modules}
+    parent = out
+    if gpu:
+        out = out / "gpu"
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "metadata.json", {**metadata(), "smoke": smoke, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")})
-    total = sum(m.steps(configs[n]) for n, m in modules.items())
+    meta = {**metadata(), "smoke": smoke, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+    if gpu:
+        meta.update(gpu=gpu_name(), gpu_run=True)
+    write_json(out / "metadata.json", meta)
+    total = sum(_call(m.steps, configs[n], gpu=gpu) for n, m in modules.items())
     timings = {}
     with tqdm(total=total, desc="bench", unit="step", dynamic_ncols=True) as bar:
         for name, module in modules.items():
@@ -49,10 +79,25 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
             t0 = time.perf_counter()
             folder = out / name
             folder.mkdir(parents=True, exist_ok=True)
-            kwargs = {}
-            if "cache_dir" in inspect.signature(module.run).parameters:
-                kwargs["cache_dir"] = out / "runs"
-            module.run(configs[name], folder, bar, **kwargs)
+            _call(module.run, configs[name], folder, bar, cache_dir=out / "runs", gpu=gpu)
             timings[name] = time.perf_counter() - t0
     write_json(out / "timings.json", timings)
-    return write_report(out)
+    report = write_report(out)
+    if gpu and (parent / "metadata.json").exists():
+        report = write_report(parent)  # the main report gains its GPU section
+    return report
+
+
+def method_cases(smoke: bool = True) -> list[tuple[str, dict]]:
+    """Every distinct (method, params) pair the experiments' configs run, defaults first."""
+    from . import registry
+
+    cases = [(name, {}) for name in sorted(registry.available())]
+    for name in EXPERIMENTS:
+        module = experiment(name)
+        if hasattr(module, "method_cases"):
+            cases += module.method_cases(load_config(name, smoke))
+    unique = {}
+    for method, params in cases:
+        unique.setdefault(registry.create(method, **params).label, (method, params))
+    return list(unique.values())

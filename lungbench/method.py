@@ -122,5 +122,11 @@ class Method:
     def label(self) -> str:
         return format_label(self.name, self.params)
 
+    @property
+    def short_label(self) -> str:
+        """The label with only the parameters that differ from their defaults (for tables)."""
+        changed = {k: v for k, v in self.params.items() if v != self.parameters[k][0]}
+        return format_label(self.name, changed)
+
     def __repr__(self) -> str:
         return self.label

@@ -30,12 +30,36 @@ def write_report(folder: Path) -> Path:
     ]
     if timings:
         parts += ["Experiment wall times: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()), ""]
-    for name in EXPERIMENTS:
-        sub = folder / name
-        if not sub.is_dir() or not any(sub.glob("*.csv")):
-            continue
-        module = experiment(name)
-        parts += [f"## {module.TITLE} (`{name}`)", "", (module.__doc__ or "").strip(), "", module.report(sub, figures), ""]
+    if meta.get("gpu_run"):
+        parts += _gpu_sections(folder, figures, meta)
+    else:
+        for name in EXPERIMENTS:
+            sub = folder / name
+            if not sub.is_dir() or not any(sub.glob("*.csv")):
+                continue
+            module = experiment(name)
+            parts += [f"## {module.TITLE} (`{name}`)", "", (module.__doc__ or "").strip(), "", module.report(sub, figures), ""]
+        gpu = folder / "gpu"
+        if (gpu / "metadata.json").exists():
+            gpu_meta = json.loads((gpu / "metadata.json").read_text())
+            parts += [f"# GPU runs ({gpu_meta.get('gpu') or 'unknown card'})", "",
+                      f"From `{gpu.name}/` (`make bench-gpu`, git {gpu_meta.get('git_sha')}, "
+                      f"{gpu_meta.get('cpu_count')}-core `{gpu_meta.get('cpu')}` host); its own report is "
+                      f"[gpu/REPORT.md](gpu/REPORT.md).", ""]
+            parts += _gpu_sections(gpu, figures, gpu_meta)
     path = folder / "REPORT.md"
     atomic_write_text(path, "\n".join(parts))
     return path
+
+
+def _gpu_sections(folder: Path, figures: Path, meta: dict) -> list[str]:
+    from .bench import EXPERIMENTS, experiment
+
+    parts = []
+    for name in EXPERIMENTS:
+        module = experiment(name)
+        sub = folder / name
+        if hasattr(module, "report_gpu") and sub.is_dir() and any(sub.glob("*.csv")):
+            parts += [f"## {module.TITLE}, GPU part (`{name} --gpu`)", "",
+                      module.report_gpu(sub, figures, meta.get("gpu") or "unknown card"), ""]
+    return parts

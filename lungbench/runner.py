@@ -97,6 +97,7 @@ def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
     method = registry.create(spec.method, **spec.params)
     summary = {
         "label": method.label,
+        "short_label": method.short_label,
         "method": spec.method,
         "mesh": spec.mesh,
         "n_vertices": mesh.n_vertices,

@@ -12,7 +12,12 @@ Parameters (first value is the default): ``transfer`` (normalized | literal), ``
 of a force handed on), ``rho_mode`` (fixed: rho as given — the paper; physical:
 ``1 - ρ = (h/L)²`` with h the mean edge length and ``diffusion_mm`` = L, so the field does not
 depend on resolution), ``solver``, ``tol`` (max unshot / f at the end), ``direction``,
-``volume_control``.
+``volume_control``, ``backend`` (numpy | warp) and ``device`` (cpu | cuda:0, for warp).
+
+With ``backend=warp`` the solvers jacobi, parallel and cg, the paper direction and the
+per-frame update run as Warp kernels on ``device`` (:mod:`lungbench.kernels.southwell_warp`);
+sequential and direct stay on the host. Positions come back in float32 (the rest mesh itself
+is returned exactly at the rest volume). A CUDA device where there is none skips the run.
 """
 from __future__ import annotations
 
@@ -45,6 +50,8 @@ class Southwell(Method):
         "tol": [1e-6],
         "direction": list(dirs.DIRECTIONS),
         "volume_control": list(VOLUME_CONTROLS),
+        "backend": ["numpy", "warp"],
+        "device": ["cpu", "cuda:0"],
     }
 
     def validate(self):
@@ -60,12 +67,35 @@ class Southwell(Method):
             raise UserError(f"southwell: diffusion_mm must be > 0; got {p['diffusion_mm']}")
         if p["solver"] == "cg" and p["transfer"] == "literal":
             raise UserError("southwell: solver=cg needs transfer=normalized (a symmetrizable system)")
+        if p["backend"] == "numpy" and p["device"] != "cpu":
+            raise UserError(f"southwell: device={p['device']} needs backend=warp (the numpy backend runs on the cpu)")
+        if p["backend"] == "warp" and p["device"] != "cpu" and not p["device"].startswith("cuda"):
+            raise UserError(f"southwell: unknown device {p['device']!r}; valid devices: cpu, cuda:0")
+
+    def skip(self, mesh, scenario):
+        if self.params["backend"] == "warp":
+            from lungbench.errors import SkipRun
+            from lungbench.kernels.warp_runtime import check_device
+
+            try:
+                check_device(self.params["device"])
+            except SkipRun as reason:
+                return True, str(reason)
+        return False, ""
+
+    @property
+    def _on_device(self) -> bool:
+        return self.params["backend"] == "warp"
 
     def compile(self):
         if self.params["solver"] == "sequential":
             from lungbench.kernels import southwell_sequential
 
             southwell_sequential.load()
+        if self._on_device:
+            from lungbench.kernels import southwell_warp
+
+            southwell_warp.warm_up(self.params["device"])
 
     def prepare(self, mesh, scenario):
         p = self.params
@@ -76,16 +106,36 @@ class Southwell(Method):
             rho = shooting.physical_rho(mesh.mean_edge_length, p["diffusion_mm"])
         E = shooting.transfer_matrix(mesh.adjacency, strain, rho, p["transfer"])
         self._spectral_bound = shooting.check_convergent(E, p["transfer"], rho)
-        result = shooting.solve(p["solver"], E, strain, mesh.adjacency, tol=p["tol"], reading=p["transfer"])
+        if self._on_device and p["solver"] in ("jacobi", "parallel", "cg"):
+            from lungbench.kernels import southwell_warp
+
+            result = southwell_warp.solve(p["solver"], mesh.adjacency, strain, rho, p["transfer"], p["tol"], p["device"])
+        else:
+            result = shooting.solve(p["solver"], E, strain, mesh.adjacency, tol=p["tol"], reading=p["transfer"])
         self.rho = rho
         self.result = result
         self.shot = result.shot / result.shot.mean()  # the scale is absorbed by s
-        self.direction = dirs.directions(p["direction"], mesh, self.shot)
+        if self._on_device and p["direction"] == "paper":
+            from lungbench.kernels import southwell_warp
+
+            self.direction = southwell_warp.paper_directions(mesh.adjacency, self.shot, dirs.radial(mesh), p["device"])
+        else:
+            self.direction = dirs.directions(p["direction"], mesh, self.shot)
         self.motion = LinearMotion(mesh.vertices, self.shot[:, None] * self.direction, mesh.faces, p["volume_control"])
+        self.device_motion = None
+        if self._on_device:
+            from lungbench.kernels import southwell_warp
+
+            self.device_motion = southwell_warp.DeviceMotion(self.motion.rest, self.motion.velocity, p["device"])
         self._strain = strain
 
     def frame(self, target_volume):
-        return self.motion.frame(target_volume)
+        if self.device_motion is None:
+            return self.motion.frame(target_volume)
+        s = self.motion.control.solve(target_volume)
+        if s == 0.0:
+            return self.motion.rest  # the rest mesh, exactly
+        return self.device_motion.positions(s)
 
     def stats(self):
         r = self.result

@@ -21,3 +21,22 @@ def test_smoke_bench_end_to_end(tmp_path):
     (out / "REPORT.md").unlink()
     p = subprocess.run([sys.executable, "-m", "lungbench", "report", str(out)], capture_output=True, text=True)
     assert p.returncode == 0 and (out / "REPORT.md").read_text() == report
+
+
+def test_scaling_gpu_part_runs_on_the_warp_cpu_device(tmp_path):
+    """The code of ``bench --gpu`` (kernel timing, solve study, report) on Warp's cpu device."""
+    from lungbench.bench import load_config
+    from lungbench.experiments import scaling
+    from lungbench.results import read_table
+
+    cfg = load_config("scaling", smoke=True)
+    cfg.update(device="cpu", sizes=[255, 1000], solve_vertices=1000, solve_rhos=[0.9, 0.99],
+               gpu_runs=[{"method": "southwell", "params": {"backend": "warp", "device": "cpu", "solver": "parallel"}}])
+    scaling.run(cfg, tmp_path, gpu=True)
+    solve = read_table(tmp_path / "solve.csv")
+    assert set(solve.status) == {"ok"} and (solve.residual <= cfg["solve_tol"]).all()
+    assert len(solve) == 4 * 3  # 2 rhos + the physical one, 4 solvers each
+    kernel = read_table(tmp_path / "kernel.csv")
+    assert list(kernel.n_vertices) == [255, 1000]
+    text = scaling.report_gpu(tmp_path, tmp_path / "figures", "a test card")
+    assert "a test card" in text and "### The shot solve on the GPU" in text

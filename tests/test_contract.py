@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from lungbench import registry, scenarios
+from lungbench.bench import method_cases
 from lungbench.errors import UserError
 from lungbench.loading import load_mesh
 from lungbench.method import Method
@@ -10,8 +11,11 @@ from lungbench.method import Method
 METHODS = sorted(registry.available())
 
 
-@pytest.mark.parametrize("name", METHODS)
-def test_method_contract(name):
+CASES = method_cases(smoke=True)  # every method's defaults and every combination the smoke bench runs
+
+
+@pytest.mark.parametrize("name,params", CASES, ids=[registry.create(n, **p).short_label for n, p in CASES])
+def test_method_contract(name, params):
     cls = registry.get(name)
     assert issubclass(cls, Method) and cls.name == name and cls.description
     for key, values in cls.parameters.items():
@@ -20,7 +24,7 @@ def test_method_contract(name):
     scenario = scenarios.get("upright")
     runs = []
     for _ in range(2):
-        m = cls()
+        m = cls(**params)
         skip, reason = m.skip(mesh, scenario)
         if skip:
             pytest.skip(reason)

@@ -1,0 +1,270 @@
+"""``scaling`` — prepare and per-frame time against vertex count, 255 → ~3 M vertices, for every
+method and backend that fits the budget (the others are skipped with a reason), with fitted
+log-log slopes.
+
+The CPU part runs in ``make bench``. ``make bench-gpu`` (``--gpu``) runs the CUDA part into
+``results/gpu/``: the same runs on ``cuda:0``; the per-frame update timed on the device (a CUDA
+graph of frames, CUDA events) next to a device copy of the same bytes; and the shot solve at the
+largest size for Jacobi, Parallel Southwell and CG on the GPU and CG on the host, at the default
+fixed ρ and as ρ → 1.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from lungbench.errors import ConfigError
+from lungbench.results import read_table, write_table
+from lungbench.runner import RunSpec, execute, flatten
+
+NAME = "scaling"
+TITLE = "Scaling with the vertex count"
+DEFAULTS = {
+    "sizes": [255, 1000, 4000, 16000, 65000, 260000, 1000000, 3000000],
+    "schedule": {"name": "ramp", "steps": 4},
+    "runs": [],  # [{method, params, max_vertices}], CPU part
+    "gpu_runs": [],  # the same, for --gpu
+    "kernel_frames": 100,  # frames in one timed CUDA graph
+    "kernel_repeats": 20,
+    "solve_vertices": 3000000,  # the size of the GPU solve study
+    "solve_rhos": [0.9, 0.99, 0.999, 0.9999],
+    "solve_tol": 1e-6,
+    "solve_max_seconds": 60.0,  # a solver whose cost at a smaller rho predicts more is skipped
+    "host_solve_max_vertices": 3000000,
+    "device": "cuda:0",  # the Warp device of the GPU part (tests run it on "cpu")
+}
+
+
+def _entries(cfg: dict, key: str) -> list[dict]:
+    out = []
+    for k, entry in enumerate(cfg[key]):
+        if not isinstance(entry, dict) or "method" not in entry:
+            raise ConfigError(f"configs/scaling.toml: {key}[{k}] needs a method (and optional params, max_vertices)")
+        unknown = set(entry) - {"method", "params", "max_vertices"}
+        if unknown:
+            raise ConfigError(f"configs/scaling.toml: {key}[{k}]: unknown key(s) {', '.join(sorted(unknown))}; "
+                              "valid keys: max_vertices, method, params")
+        out.append({"params": {}, "max_vertices": max(cfg["sizes"]), **entry})
+    return out
+
+
+def steps(cfg: dict, gpu: bool = False) -> int:
+    runs = _entries(cfg, "gpu_runs" if gpu else "runs")
+    extra = len(cfg["sizes"]) + len(cfg["solve_rhos"]) + 1 if gpu else 0
+    return len(runs) * len(cfg["sizes"]) + extra
+
+
+def _run_ladder(cfg, runs, progress) -> list[dict]:
+    rows = []
+    for entry in runs:
+        for n in cfg["sizes"]:
+            spec = RunSpec(f"phantom:{n}", entry["method"], dict(entry["params"]), "upright", {}, dict(cfg["schedule"]))
+            if n > entry["max_vertices"]:
+                from lungbench import registry
+
+                method = registry.create(entry["method"], **entry["params"])
+                rows.append({"label": method.short_label, "method": entry["method"], "n_vertices": n, "status": "skipped",
+                             "reason": f"above max_vertices={entry['max_vertices']} set for it in configs/scaling.toml"})
+            else:
+                summary = flatten([execute(spec)])[0][0]
+                summary["label"] = summary["short_label"]
+                rows.append({k: summary.get(k) for k in ("label", "method", "n_vertices", "status", "reason", "prepare_s",
+                                                         "frame_median_s", "frame_p95_s", "solver_iterations",
+                                                         "solver_s", "max_volume_error")})
+                for key in ("param_backend", "param_device", "param_solver", "param_integrator"):
+                    if key in summary:
+                        rows[-1][key.removeprefix("param_")] = summary[key]
+            if progress is not None:
+                progress.update(1)
+    return rows
+
+
+def _kernel_rows(cfg, progress) -> list[dict]:
+    from lungbench import registry, scenarios
+    from lungbench.kernels.device_timing import time_update
+    from lungbench.loading import load_mesh
+
+    rows = []
+    for n in cfg["sizes"]:
+        mesh = load_mesh(f"phantom:{n}")
+        method = registry.create("southwell", solver="cg")
+        method.prepare(mesh, scenarios.get("upright"))
+        rows.append(time_update(mesh.vertices, method.shot, method.direction, cfg["device"],
+                                frames=cfg["kernel_frames"], repeats=cfg["kernel_repeats"]))
+        if progress is not None:
+            progress.update(1)
+    return rows
+
+
+def _solve_rows(cfg, progress) -> list[dict]:
+    """The shot solve at ``solve_vertices`` for each ρ, GPU solvers and host CG side by side."""
+    from lungbench import scenarios, shooting
+    from lungbench.kernels import southwell_warp
+    from lungbench.loading import load_mesh
+
+    mesh = load_mesh(f"phantom:{cfg['solve_vertices']}")
+    strain = scenarios.get("upright").fields(mesh).compliance
+    rhos = list(cfg["solve_rhos"]) + [shooting.physical_rho(mesh.mean_edge_length, 40.0)]
+    rows, predicted = [], {}
+    southwell_warp.warm_up(cfg["device"])
+    for rho in rhos:
+        E = shooting.transfer_matrix(mesh.adjacency, strain, rho)
+        gpu = cfg["device"]
+        for where, solver in [(gpu, "jacobi"), (gpu, "parallel"), (gpu, "cg"), ("host", "cg")]:
+            key = (where, solver)
+            row = {"n_vertices": mesh.n_vertices, "rho": rho, "one_minus_rho": 1 - rho, "device": where, "solver": solver,
+                   "physical_rho": rho == rhos[-1]}
+            if predicted.get(key, 0.0) > cfg["solve_max_seconds"] or (
+                    where == "host" and mesh.n_vertices > cfg["host_solve_max_vertices"]):
+                rows.append({**row, "status": "skipped",
+                             "reason": f"predicted over solve_max_seconds={cfg['solve_max_seconds']}"})
+                continue
+            try:
+                if where == "host":
+                    r = shooting.solve_cg(E, strain, mesh.adjacency, tol=cfg["solve_tol"])
+                else:
+                    r = southwell_warp.solve(solver, mesh.adjacency, strain, rho, "normalized", cfg["solve_tol"], where)
+                rows.append({**row, "status": "ok", "iterations": r.iterations, "work": r.work, "seconds": r.seconds,
+                             "residual": r.residual})
+                # iteration counts grow like 1/(1-ρ) (jacobi, parallel) or 1/√(1-ρ) (cg) — extrapolate
+                power = 0.5 if solver == "cg" else 1.0
+                predicted[key] = r.seconds * 10 ** power
+            except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
+                rows.append({**row, "status": "failed", "reason": f"{type(exc).__name__}: {exc}"})
+        if progress is not None:
+            progress.update(1)
+    return rows
+
+
+def method_cases(cfg: dict) -> list[tuple[str, dict]]:
+    """The (method, params) pairs this experiment runs (the contract test runs each)."""
+    return [(e["method"], dict(e["params"])) for e in _entries(cfg, "runs") + _entries(cfg, "gpu_runs")]
+
+
+def run(cfg: dict, out: Path, progress=None, gpu: bool = False) -> None:
+    if not gpu:
+        write_table(out / "ladder.csv", _run_ladder(cfg, _entries(cfg, "runs"), progress))
+        return
+    write_table(out / "ladder.csv", _run_ladder(cfg, _entries(cfg, "gpu_runs"), progress))
+    write_table(out / "kernel.csv", _kernel_rows(cfg, progress))
+    write_table(out / "solve.csv", _solve_rows(cfg, progress))
+
+
+def fitted_slopes(rows, x="n_vertices", ys=("prepare_s", "frame_median_s"), min_n: int = 10_000) -> list[dict]:
+    """Least-squares log-log slope of each timing against n, per label, over n ≥ ``min_n``
+    (below it fixed overheads dominate)."""
+    out = []
+    ok = rows[rows.status == "ok"]
+    for label, group in ok.groupby("label", sort=False):
+        g = group[group[x] >= min_n]
+        entry = {"label": label}
+        for y in ys:
+            vals = g[[x, y]].dropna()
+            vals = vals[vals[y] > 0]
+            entry[f"{y}_slope"] = float(np.polyfit(np.log(vals[x]), np.log(vals[y]), 1)[0]) if len(vals) >= 2 else np.nan
+        out.append(entry)
+    return out
+
+
+def _plot(rows, figures: Path, name: str, title: str) -> str:
+    import matplotlib.pyplot as plt
+
+    from lungbench.plotting import save
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    ok = rows[rows.status == "ok"]
+    for label, g in ok.groupby("label", sort=False):
+        short = label
+        axes[0].loglog(g.n_vertices, g.prepare_s, "o-", label=short)
+        axes[1].loglog(g.n_vertices, g.frame_median_s, "o-", label=short)
+    axes[0].set_ylabel("prepare (s)")
+    axes[1].set_ylabel("per-frame median (s)")
+    for ax in axes:
+        ax.set_xlabel("vertices")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[1].legend(fontsize=6)
+    fig.suptitle(title)
+    save(fig, figures / name)
+    return f"![{title}](figures/{name})"
+
+
+def _ladder_table(rows) -> str:
+    shown = rows.copy()
+    shown["frame_ms"] = shown.frame_median_s * 1e3
+    cols = [c for c in ("label", "n_vertices", "status", "prepare_s", "frame_ms", "solver_iterations",
+                        "max_volume_error") if c in shown]
+    table = shown[shown.status == "ok"][cols]
+    skipped = shown[shown.status != "ok"]
+    text = table.to_markdown(index=False, floatfmt=".3g")
+    if len(skipped):
+        reasons = skipped.groupby(["label", "reason"], sort=False).n_vertices.apply(
+            lambda s: ", ".join(str(v) for v in s)).reset_index()
+        text += "\n\nNot run: " + "; ".join(f"`{r.label}` at {r.n_vertices} ({r.reason})" for r in reasons.itertuples())
+    return text
+
+
+def report(folder: Path, figures: Path) -> str:
+    rows = read_table(folder / "ladder.csv")
+    slopes = pd.DataFrame(fitted_slopes(rows))
+    return "\n".join([
+        _plot(rows, figures, "scaling_cpu.png", "CPU: time against vertex count"),
+        "",
+        _ladder_table(rows),
+        "",
+        "Fitted log-log slopes (n ≥ 10 000; 1 = linear):",
+        "",
+        slopes.to_markdown(index=False, floatfmt=".2f"),
+        "",
+        "A frame here is the runner's frame: the method's update and its volume control, on the",
+        "host (`frame_ms`); prepare includes the shot solve and every precomputation.",
+    ])
+
+
+def report_gpu(folder: Path, figures: Path, card: str) -> str:
+    rows = read_table(folder / "ladder.csv")
+    kernel = read_table(folder / "kernel.csv")
+    solve = read_table(folder / "solve.csv")
+    k = kernel.copy()
+    for col in ("precombined_s", "copy_same_bytes_s", "paper_form_s", "paper_copy_same_bytes_s", "interactive_frame_s"):
+        k[col[:-2] + "_us"] = k[col] * 1e6
+    kt = k[["n_vertices", "bytes_per_frame", "precombined_us", "copy_same_bytes_us", "ratio_to_copy",
+            "effective_tb_per_s", "paper_form_us", "paper_copy_same_bytes_us", "paper_ratio_to_copy",
+            "interactive_frame_us"]]
+    big = k.iloc[-1]
+    solve_t = solve.copy()
+    solve_t["ms"] = solve_t.seconds * 1e3
+    cols = [c for c in ("rho", "physical_rho", "device", "solver", "status", "iterations", "ms", "residual", "reason")
+            if c in solve_t]
+    return "\n".join([
+        f"Card: **{card}**. Every number in this section was measured on it, in one `make bench-gpu` run.",
+        "",
+        "### Per-frame update on the device",
+        "",
+        kt.to_markdown(index=False, floatfmt=".3g"),
+        "",
+        f"`precombined`: `x = x⁰ + s·w` over the flat float32 coordinate stream as 16-byte vectors "
+        f"(36 bytes a vertex), a graph of {int(big.frames_per_graph)} frames timed with CUDA events. "
+        "`copy_same_bytes`: `wp.copy` graphs reading and writing as many bytes, in the same run. "
+        "`paper_form`: `x⁰ + (shot·s)·n` with vec3 loads (40 bytes a vertex) against its own same-bytes "
+        "copy. `interactive_frame`: one frame launched from Python (a recorded launch, s as an "
+        "argument) and synchronized — the launch cost that dominates small meshes.",
+        "",
+        f"At {int(big.n_vertices):,} vertices the update takes {big.precombined_us:.1f} µs, "
+        f"{big.ratio_to_copy:.3f}× the same-bytes copy ({big.effective_tb_per_s:.2f} TB/s).",
+        "",
+        "### The shot solve on the GPU (tol = max unshot / f)",
+        "",
+        solve_t[cols].to_markdown(index=False, floatfmt=".4g"),
+        "",
+        "### Runs through the harness on `cuda:0`",
+        "",
+        _plot(rows, figures, "scaling_gpu.png", f"GPU ({card}): time against vertex count"),
+        "",
+        _ladder_table(rows),
+        "",
+        "Here a frame includes copying the positions back to the host (the harness computes its",
+        "metrics there), so it measures PCIe, not the kernel; the kernel table above is the GPU",
+        "frame cost.",
+    ])
