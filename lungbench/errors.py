@@ -26,6 +26,11 @@ class NumericalFailure(RuntimeError):
     """A run that diverged or did not converge; recorded as ``status`` with this message."""
 
 
+class Unstable(NumericalFailure):
+    """A time integration that blew up (non-finite state, energy growth, volume runaway):
+    recorded as ``status = unstable`` with the frame where it happened."""
+
+
 def unknown_name(kind: str, name: str, valid) -> UserError:
     """A :class:`UserError` for an unknown name, listing the valid ones."""
     valid = sorted(valid)

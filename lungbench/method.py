@@ -58,6 +58,10 @@ class Method:
     #: strings is a closed choice; numeric parameters accept any value that :meth:`validate`
     #: allows, the list being the values a default grid sweeps.
     parameters: dict[str, list] = {}
+    #: False: positions are a function of the target volume alone (the rest mesh comes back
+    #: exactly at the rest volume, in any frame). True: a dynamic simulation whose frames depend
+    #: on the ones before (exact rest only before the first move; lag is measured, not hidden).
+    stateful: bool = False
 
     def __init__(self, **params):
         unknown = set(params) - set(self.parameters)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from . import registry, scenarios
-from .errors import NumericalFailure, SkipRun, UserError
+from .errors import NumericalFailure, SkipRun, Unstable, UserError
 from .loading import load_mesh
 from .metrics import frame_metrics
 from .results import RunCache
@@ -127,7 +127,10 @@ def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
             captured = {k: np.asarray(v).tolist() for k, v in method.fields().items()}
         for k, target in enumerate(targets):
             t0 = time.perf_counter()
-            positions = method.frame(float(target))
+            try:
+                positions = method.frame(float(target))
+            except Unstable as exc:
+                raise Unstable(f"{exc} at frame {k}") from None
             frame_s.append(time.perf_counter() - t0)
             row = {"frame": k, "time_s": schedule.times()[k], "frame_s": frame_s[-1]}
             row.update(frame_metrics(mesh, fields, positions, float(target), excursion))
@@ -139,6 +142,8 @@ def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
                 break
     except SkipRun as exc:
         status, reason = "skipped", str(exc)
+    except Unstable as exc:
+        status, reason = "unstable", str(exc)
     except UserError as exc:
         status, reason = "refused", str(exc)
     except NumericalFailure as exc:
@@ -149,6 +154,8 @@ def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
         log.debug("run %s crashed:\n%s", method.label, traceback.format_exc())
         status, reason = "error", f"{type(exc).__name__}: {exc}"
     summary["status"], summary["reason"] = status, reason
+    if "prepare_s" in summary:
+        summary.update(method.stats())  # again: counts of the frames' work
     if frame_s:
         summary["frame_median_s"] = float(np.median(frame_s))
         summary["frame_p95_s"] = float(np.percentile(frame_s, 95))

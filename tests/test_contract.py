@@ -5,6 +5,7 @@ import pytest
 from lungbench import registry, scenarios
 from lungbench.bench import method_cases
 from lungbench.errors import UserError
+from lungbench.geometry import signed_volume
 from lungbench.loading import load_mesh
 from lungbench.method import Method
 
@@ -34,7 +35,12 @@ def test_method_contract(name, params):
         runs.append(frames)
         for x in frames:
             assert x.shape == mesh.vertices.shape and np.all(np.isfinite(x))
-        assert np.array_equal(frames[0], mesh.vertices) and np.array_equal(frames[-1], mesh.vertices)
+        assert np.array_equal(frames[0], mesh.vertices)
+        if cls.stateful:  # a dynamic method comes back near the rest volume, with its lag
+            miss = abs(signed_volume(frames[-1], mesh.faces) - mesh.volume)
+            assert miss <= 0.1 * 0.15 * mesh.volume
+        else:
+            assert np.array_equal(frames[-1], mesh.vertices)
         assert isinstance(m.stats(), dict)
     for a, b in zip(*runs):  # deterministic
         assert np.array_equal(a, b)

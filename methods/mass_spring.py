@@ -1,0 +1,254 @@
+"""``mass_spring`` — the baseline with the stiffness problem: a damped mass-spring surface
+inflated by gas pressure, the pressure controlled so that the volume follows the schedule.
+
+Model (:mod:`lungbench.springs`; units mm, s, tonne, N, MPa):
+
+* **masses** lumped from the vertex areas, the lung's mass (``LUNG_DENSITY`` × rest volume)
+  spread over its surface;
+* **springs** on the mesh edges, plus ``bending`` × as stiff springs across every edge (between
+  the two opposite vertices), plus ``recoil`` × as stiff springs from every vertex to its lung's
+  volume centroid (a fixed interior node: the parenchyma's elastic recoil, without which the
+  surface network alone resists normal motion only through its curvature and the calibrated
+  breathing is a few floppy regions ballooning); rest lengths from the rest mesh;
+* **stiffness** ``k_e = stiffness · k₀ / S_e``, ``S_e`` the mean initial strain (compliance) of
+  the spring's ends — compliant regions stretch more. ``k₀`` is *calibrated*: at
+  ``stiffness = 1`` the static pressure–volume compliance of the mesh is that of a healthy lung,
+  ``0.2 L/cmH₂O`` for 2.5 L of lung, scaled by the rest volume (West, *Respiratory Physiology*);
+* **damping**: viscous ``−γ·m·v`` with ``γ = 2·damping·ω_b``, ``ω_b`` the frequency of the
+  breathing (static-response) mode, so ``damping`` is that mode's damping ratio; and optional
+  spring damping ``spring_damping`` = β (s), a force ``β·k·(relative speed)`` along each spring;
+* **rigid motion** removed by fixing each lung's hilum (the ``HILUM_FRACTION`` of its vertices
+  nearest the medial point at mid-height) or by weak tethers to the rest positions
+  (``anchor = tethers``: ``TETHER`` × the mean spring stiffness);
+* **pressure**: the force on vertex i is ``p · ∂V/∂x_i``, the exact volume gradient.
+
+**Volume control (dynamic, with a controller).** Within a frame the target volume ramps linearly
+from the previous target; every substep sets ``p = (V* − V₀)/C + K_p·(V* − V)/C + p_I`` with
+``Δp_I = dt/(τ_I + dt)·(V* − V)/C``, ``K_p = 1/(1 + (ω_b·dt)²)`` and C the calibrated compliance
+divided by ``stiffness``: feed-forward from the linear compliance, proportional and integral
+feedback, with gains that stay stable for the long steps of the implicit integrator. The harness sees the
+volume at the end of each frame, so the lag and overshoot of this controller are in the rows
+(``volume_error``), not hidden. The method is *stateful*: a frame's positions depend on the
+frames before it.
+
+**Integrators.** ``explicit`` (symplectic Euler): ``dt_mode = stable`` takes
+``0.9·dt_stable``, ``dt_stable = 2/√λ_max(M⁻¹K)`` (with the damping correction), so the substeps
+a frame grow like √stiffness; ``dt_mode = fixed`` uses ``dt`` as given and blows up above the
+limit (``status = unstable``). ``implicit``: backward Euler (Baraff–Witkin) with ``substeps``
+steps a frame (1 when 0), ``linear_solver`` direct (SuperLU) or cg (pyamg-preconditioned).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.sparse.linalg as spla
+
+from lungbench.errors import NumericalFailure, SkipRun, Unstable, UserError
+from lungbench.method import Method
+from lungbench.registry import register
+from lungbench.schedules import ML
+from lungbench.springs import LINEAR_SOLVERS, MassSpring, bending_pairs, check_state, substep_for_counting
+
+#: lung mass per rest volume, t/mm³ (about 0.35 kg per litre of air-filled lung)
+LUNG_DENSITY = 0.35e-3 / 1e6
+#: healthy static lung compliance, mm³/MPa per mm³ of rest volume: 0.2 L/cmH₂O for 2.5 L
+COMPLIANCE_PER_VOLUME = (0.2e6 / 98.0665e-6) / 2.5e6
+CMH2O = 98.0665e-6  # MPa
+HILUM_FRACTION = 0.02
+TETHER = 1e-3
+SAFETY = 0.9
+TAU_I = 0.05  # s, integral time of the pressure controller
+
+
+@register
+class MassSpringMethod(Method):
+    name = "mass_spring"
+    description = "damped mass-spring surface inflated by controlled gas pressure (explicit or implicit)"
+    stateful = True
+    parameters = {
+        "integrator": ["explicit", "implicit"],
+        "stiffness": [1.0, 10.0, 100.0, 1000.0],
+        "damping": [1.0],
+        "spring_damping": [0.0],
+        "dt_mode": ["stable", "fixed"],
+        "dt": [1e-3],
+        "substeps": [0],
+        "bending": [0.1],
+        "recoil": [1.0],
+        "anchor": ["hilum", "tethers"],
+        "frame_s": [0.1],
+        "linear_solver": list(LINEAR_SOLVERS),
+        "max_substeps": [20000],
+    }
+
+    def validate(self):
+        p = self.params
+        for key in ("stiffness", "dt", "frame_s"):
+            if not p[key] > 0:
+                raise UserError(f"mass_spring: {key} must be > 0; got {p[key]}")
+        for key in ("damping", "spring_damping", "bending", "recoil"):
+            if not p[key] >= 0:
+                raise UserError(f"mass_spring: {key} must be >= 0; got {p[key]}")
+        if p["substeps"] < 0 or p["max_substeps"] < 1:
+            raise UserError("mass_spring: substeps must be >= 0 (0: derived from dt) and max_substeps >= 1")
+
+    # ---- set-up -----------------------------------------------------------------------------------
+    def build(self, mesh, scenario) -> MassSpring:
+        """The spring system at the calibrated stiffness (no time step chosen yet)."""
+        p = self.params
+        n = mesh.n_vertices
+        S = scenario.fields(mesh).compliance
+        groups = [(mesh.edges, 1.0)]
+        if p["bending"] > 0:
+            groups.append((bending_pairs(mesh.faces), p["bending"]))
+        centres = np.array([mesh.vertices[mesh.components == c].mean(axis=0) for c in range(mesh.n_components)])
+        if p["recoil"] > 0:  # vertex -> its lung's centre node (index n + component)
+            groups.append((np.stack([np.arange(n), n + mesh.components], axis=1), p["recoil"]))
+        springs = np.concatenate([g for g, _ in groups])
+        ends = np.where(springs[:, 1] >= n, springs[:, 0], springs[:, 1])
+        weight = np.concatenate([np.full(len(g), w) for g, w in groups]) / (0.5 * (S[springs[:, 0]] + S[ends]))
+        area_share = mesh.vertex_areas / mesh.vertex_areas.sum()
+        masses = np.concatenate([LUNG_DENSITY * mesh.volume * area_share, np.ones(len(centres))])
+        fixed = np.concatenate([hilum_vertices(mesh) if p["anchor"] == "hilum" else np.zeros(n, bool),
+                                np.ones(len(centres), bool)])
+        tether = TETHER * float(weight.mean()) if p["anchor"] == "tethers" else 0.0
+        system = MassSpring(np.concatenate([mesh.vertices, centres]), springs, weight, masses, mesh.faces, fixed,
+                            beta=p["spring_damping"], tether=tether)
+        # calibrate k0: the static response to unit pressure, with unit k0
+        K = -system.stiffness_matrix(clamp=False)
+        keep = np.flatnonzero(np.repeat(system.free > 0, 3))
+        g = system.volume_gradient(system.x).reshape(-1)
+        u = np.zeros_like(g)
+        u[keep] = spla.spsolve(K[keep][:, keep].tocsc(), g[keep])
+        if not np.all(np.isfinite(u)):
+            raise NumericalFailure("mass_spring: the linearized spring network is singular; use bending > 0")
+        target_compliance = COMPLIANCE_PER_VOLUME * mesh.volume
+        k0 = float(g @ u) / target_compliance
+        system.k *= k0 * p["stiffness"]
+        system.tether *= k0 * p["stiffness"]
+        self.k0 = k0
+        self.compliance = target_compliance / p["stiffness"]
+        mode = u.reshape(-1, 3)
+        modal_k = float(u @ (K @ u)) * k0 * p["stiffness"]
+        modal_m = float((np.repeat(masses, 3) * u * u).sum())
+        self.breathing_omega = math.sqrt(modal_k / modal_m)
+        system.gamma = 2.0 * p["damping"] * self.breathing_omega
+        self._mode = mode
+        return system
+
+    def prepare(self, mesh, scenario):
+        p = self.params
+        self.mesh = mesh
+        self.system = self.build(mesh, scenario)
+        self.omega_max = self.system.largest_frequency()
+        self.dt_stable = self.system.stable_dt(self.omega_max)
+        if p["substeps"] > 0:
+            substeps = p["substeps"]
+        elif p["integrator"] == "implicit" and p["dt_mode"] == "stable":
+            substeps = 1
+        else:
+            dt = SAFETY * self.dt_stable if p["dt_mode"] == "stable" else p["dt"]
+            substeps = math.ceil(p["frame_s"] / dt - 1e-9)
+        self.substeps = substeps
+        self.dt = p["frame_s"] / substeps
+        if substeps > p["max_substeps"]:
+            raise SkipRun(f"needs {substeps} substeps a frame (dt_stable={self.dt_stable:.3g} s), over "
+                          f"max_substeps={p['max_substeps']}")
+        self.rest_volume = mesh.volume
+        self._previous_target = mesh.volume
+        self._p_integral = 0.0
+        self._started = False
+        self.frames_done = 0
+        self.substeps_done = 0
+        self.blowup_frame = None
+
+    # ---- frames -------------------------------------------------------------------------------------
+    def _pressure(self, target: float, reached: float, volume: float, dt: float) -> float:
+        """Feed-forward ``(V* − V₀)/C`` plus proportional and integral feedback on the miss. The
+        gains fall with ``ω_b·dt``: a step much longer than the breathing mode is quasi-static,
+        where a unit proportional gain would make the volume alternate about the target."""
+        C = self.compliance
+        miss = (reached - volume) / C  # against the target the state should have reached by now
+        self._p_integral += dt / (TAU_I + dt) * miss
+        gain = 1.0 / (1.0 + (self.breathing_omega * dt) ** 2)
+        return (target - self.rest_volume) / C + gain * miss + self._p_integral
+
+    def frame(self, target_volume):
+        system = self.system
+        if not self._started and target_volume == self.rest_volume:
+            return self.mesh.vertices  # nothing has moved yet: the rest mesh, exactly
+        self._started = True
+        excursion = abs(target_volume - self.rest_volume) + 100 * ML
+        energy_limit = 1e3 * excursion**2 / self.compliance  # 1000× the work of inflating by the excursion
+        start = self._previous_target
+        implicit = self.params["integrator"] == "implicit"
+        with np.errstate(all="ignore"):
+            for k in range(self.substeps):
+                target = start + (k + 1) / self.substeps * (target_volume - start)
+                reached = start + k / self.substeps * (target_volume - start)
+
+                def pressure(volume):
+                    return self._pressure(target, reached, volume, self.dt)
+
+                if implicit:
+                    system.step_implicit(self.dt, pressure, self.params["linear_solver"])
+                else:
+                    system.step_explicit(self.dt, pressure)
+                if k % 64 == 63 or k == self.substeps - 1:
+                    reason = check_state(system, 20 * excursion, energy_limit)
+                    if reason:
+                        self.blowup_frame = self.frames_done
+                        raise Unstable(f"{reason} after {self.substeps_done + k + 1} substeps "
+                                       f"(dt={self.dt:.3g} s, dt_stable={self.dt_stable:.3g} s)")
+        self.substeps_done += self.substeps
+        self.frames_done += 1
+        self._previous_target = target_volume
+        return system.x[: self.mesh.n_vertices]
+
+    # ---- reporting ----------------------------------------------------------------------------------
+    def stats(self):
+        return {
+            "k0_n_per_mm": self.k0,
+            "omega_max": self.omega_max,
+            "dt_stable_s": self.dt_stable,
+            "dt_s": self.dt,
+            "substeps_per_frame": self.substeps,
+            "breathing_mode_hz": self.breathing_omega / (2 * math.pi),
+            "compliance_ml_per_cmh2o": self.compliance * CMH2O / ML,
+            "implicit_iterations": self.system.implicit_iterations,
+            "substeps_done": self.substeps_done,
+        }
+
+    def fields(self):
+        return {"spring_stiffness": self._vertex_stiffness()}
+
+    def _vertex_stiffness(self):
+        """Mean stiffness (N/mm) of the springs at each vertex."""
+        s = self.system
+        total = np.bincount(s.i, weights=s.k, minlength=s.n) + np.bincount(s.j, weights=s.k, minlength=s.n)
+        count = np.bincount(s.i, minlength=s.n) + np.bincount(s.j, minlength=s.n)
+        return (total / np.maximum(count, 1))[: self.mesh.n_vertices]
+
+    def frame_update_for_counting(self):
+        """One explicit substep (springs, pressure gradient, integration) as plain array code."""
+        s = self.system
+        args = (s.x.copy(), s.v.copy(), s.i, s.j, s.k, s.rest_length, s.beta, s.faces, s.inv_mass, s.free, s.gamma,
+                0.001, self.dt)
+        return substep_for_counting, args, self.mesh.n_vertices
+
+
+def hilum_vertices(mesh) -> np.ndarray:
+    """Each lung's ``HILUM_FRACTION`` of vertices nearest its medial point at mid-height."""
+    fixed = np.zeros(mesh.n_vertices, dtype=bool)
+    middle = mesh.vertices.mean(axis=0)
+    for label in range(mesh.n_components):
+        idx = np.flatnonzero(mesh.components == label)
+        V = mesh.vertices[idx]
+        c = V.mean(axis=0)
+        medial = -1.0 if c[0] > middle[0] or (mesh.n_components == 1 and c[0] > 0) else 1.0
+        point = np.array([V[:, 0].min() if medial < 0 else V[:, 0].max(), c[1], c[2]])
+        count = max(3, int(round(HILUM_FRACTION * len(idx))))
+        nearest = np.argsort(np.linalg.norm(V - point, axis=1), kind="stable")[:count]
+        fixed[idx[nearest]] = True
+    return fixed

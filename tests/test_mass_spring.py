@@ -1,0 +1,171 @@
+"""The mass-spring baseline against known answers: frequencies, the stability limit, energy,
+equilibrium, the volume gradient and the implicit integrator."""
+import numpy as np
+import pytest
+
+from lungbench import geometry, registry, scenarios
+from lungbench.runner import RunSpec, execute, run_many
+from lungbench.springs import MassSpring, substep_for_counting
+
+
+@pytest.fixture(scope="module")
+def small(phantom):
+    mesh = phantom("phantom:255")
+    method = registry.create("mass_spring", damping=0.0)
+    system = method.build(mesh, scenarios.get("upright"))
+    return mesh, method, system
+
+
+def _perturbed(system, size=1e-6, seed=0):
+    s = MassSpring.__new__(MassSpring)
+    s.__dict__.update({k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in system.__dict__.items()})
+    rng = np.random.default_rng(seed)
+    s.x = s.rest + size * rng.normal(size=s.x.shape) * s.free[:, None]
+    s.v = np.zeros_like(s.x)
+    return s
+
+
+def test_two_masses_oscillate_at_the_analytic_frequency():
+    k, m1, m2 = 2.0, 1.0, 3.0
+    s = MassSpring([[0, 0, 0], [10, 0, 0]], [[0, 1]], k, [m1, m2])
+    omega = np.sqrt(k * (1 / m1 + 1 / m2))
+    assert s.largest_frequency() == pytest.approx(omega, rel=1e-12)
+    s.x[1, 0] += 0.01
+    dt, gaps = 1e-4, []
+    for _ in range(int(4 * 2 * np.pi / omega / dt)):
+        s.step_explicit(dt)
+        gaps.append(s.x[1, 0] - s.x[0, 0] - 10.0)
+    gaps = np.asarray(gaps)
+    down = np.flatnonzero((gaps[:-1] > 0) & (gaps[1:] <= 0))
+    assert np.diff(down).mean() * dt == pytest.approx(2 * np.pi / omega, rel=1e-3)
+
+
+def _stable(system, dt, steps=3000):
+    s = _perturbed(system)
+    e0 = s.energy()
+    with np.errstate(all="ignore"):
+        for _ in range(steps):
+            s.step_explicit(dt)
+    return np.isfinite(s.energy()) and s.energy() < 100 * e0
+
+
+def test_measured_stable_dt_is_within_10_percent_of_the_prediction(small):
+    _, _, system = small
+    predicted = 2.0 / system.largest_frequency()
+    lo, hi = 0.5, 1.5  # bisection on dt / predicted
+    assert _stable(system, lo * predicted) and not _stable(system, hi * predicted)
+    for _ in range(7):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _stable(system, mid * predicted) else (lo, mid)
+    assert abs(0.5 * (lo + hi) - 1.0) <= 0.1
+
+
+def test_undamped_symplectic_euler_keeps_energy_bounded(small):
+    _, _, system = small
+    s = _perturbed(system, size=1e-2)
+    dt = 0.5 * 2.0 / s.largest_frequency()
+    e0 = s.energy()
+    energies = []
+    for _ in range(10_000):
+        s.step_explicit(dt)
+        energies.append(s.energy())
+    assert max(energies) < 1.5 * e0 and min(energies) > 0
+
+
+def test_rest_shape_is_an_equilibrium_without_pressure(small):
+    _, _, system = small
+    f = system.forces(system.rest, np.zeros_like(system.rest), 0.0)
+    assert np.abs(f).max() <= 1e-12 * np.abs(system.k).max() * system.rest_length.max()
+    s = _perturbed(system, size=0.0)
+    for _ in range(100):
+        s.step_explicit(1e-4)
+    assert np.abs(s.x - s.rest).max() <= 1e-12
+
+
+def test_volume_gradient_matches_finite_differences(small):
+    mesh, _, system = small
+    rng = np.random.default_rng(1)
+    x = mesh.vertices + rng.normal(size=mesh.vertices.shape)
+    g = geometry.volume_gradient(x, mesh.faces)
+    np.testing.assert_allclose(system.volume_gradient(np.concatenate([x, system.x[mesh.n_vertices:]]))[: mesh.n_vertices], g,
+                               rtol=1e-12, atol=1e-9)
+    h = 1e-4
+    for i in rng.choice(mesh.n_vertices, 10, replace=False):
+        for axis in range(3):
+            xp, xm = x.copy(), x.copy()
+            xp[i, axis] += h
+            xm[i, axis] -= h
+            fd = (geometry.signed_volume(xp, mesh.faces) - geometry.signed_volume(xm, mesh.faces)) / (2 * h)
+            assert fd == pytest.approx(g[i, axis], rel=1e-7, abs=1e-6)
+
+
+def test_stiffness_matrix_is_the_force_jacobian(small):
+    _, _, system = small
+    s = _perturbed(system, size=0.5)
+    K = system.stiffness_matrix(s.x, clamp=False)
+    rng = np.random.default_rng(2)
+    dx = rng.normal(size=s.x.shape) * s.free[:, None]
+    h = 1e-6
+    v0 = np.zeros_like(s.x)
+    fd = (system.forces(s.x + h * dx, v0) - system.forces(s.x - h * dx, v0)) / (2 * h)
+    np.testing.assert_allclose((K @ dx.reshape(-1)).reshape(-1, 3), fd, rtol=1e-5, atol=1e-9 * np.abs(fd).max())
+
+
+def test_implicit_is_stable_at_100_times_the_explicit_limit(small):
+    mesh, method, system = small
+    dt = 100 * 2.0 / system.largest_frequency()
+    implicit, explicit = _perturbed(system, size=1e-2), _perturbed(system, size=1e-2)
+    e0 = implicit.energy()
+    p = 0.5 * (0.05 * mesh.volume) / method.compliance
+    for _ in range(50):
+        implicit.step_implicit(dt, p)
+    assert np.all(np.isfinite(implicit.x))
+    assert abs(implicit.volume() - mesh.volume) < 0.2 * mesh.volume
+    with np.errstate(all="ignore"):
+        for _ in range(50):
+            explicit.step_explicit(dt, p)
+    assert not np.all(np.isfinite(explicit.x)) or explicit.energy() > 1e6 * e0
+    for solver in ("direct", "cg"):  # pyamg-preconditioned CG agrees with the direct solve
+        a = _perturbed(system, size=1e-2)
+        a.step_implicit(dt, p, solver)
+        if solver == "direct":
+            ref = a.x.copy()
+    np.testing.assert_allclose(a.x, ref, rtol=1e-6, atol=1e-8)
+
+
+def test_counted_substep_equals_the_fast_one(small):
+    _, method, system = small
+    s = _perturbed(system, size=0.3)
+    s.gamma = 3.0
+    s.beta = 1e-4
+    x, v = s.x.copy(), s.v.copy() + 0.01
+    s.v = v.copy()
+    p, dt = 0.002, 1e-4
+    x1, v1 = substep_for_counting(x, v, s.i, s.j, s.k, s.rest_length, s.beta, s.faces, s.inv_mass, s.free, s.gamma, p, dt)
+    s.step_explicit(dt, p)
+    np.testing.assert_allclose(x1, s.x, rtol=1e-13, atol=1e-12)
+    np.testing.assert_allclose(v1, s.v, rtol=1e-11, atol=1e-12)
+
+
+def test_explicit_above_the_limit_is_unstable_in_the_rows_and_the_bench_goes_on(small):
+    specs = [RunSpec("phantom:255", "mass_spring", {"dt_mode": "fixed", "dt": 0.05}, schedule={"name": "ramp", "steps": 2}),
+             RunSpec("phantom:255", "southwell", {"solver": "direct"}, schedule={"name": "ramp", "steps": 2})]
+    first, second = run_many(specs)
+    s = first["summary"]
+    assert s["status"] == "unstable" and "at frame" in s["reason"], s["reason"]
+    assert all(np.isfinite(v) for v in s.values() if isinstance(v, float))
+    assert second["summary"]["status"] == "ok"
+
+
+def test_the_volume_follows_the_schedule(small):
+    record = execute(RunSpec("phantom:255", "mass_spring", {}, schedule={"name": "sine"}))
+    assert record["summary"]["status"] == "ok"
+    assert record["summary"]["max_volume_error"] < 0.1  # of the tidal volume: the controller's lag
+
+
+@pytest.mark.parametrize("bad", [{"stiffness": -1.0}, {"dt": 0.0}, {"damping": -0.1}, {"substeps": -2}])
+def test_out_of_range_parameters_are_refused(bad):
+    from lungbench.errors import UserError
+
+    with pytest.raises(UserError, match="mass_spring"):
+        registry.create("mass_spring", **bad)
