@@ -53,6 +53,14 @@ def run(cfg: dict, out: Path, progress=None) -> None:
         c = count_ops(fn, args, n)
         ops.append({"method": "southwell", "form": form, "flops_per_vertex": c["flops_per_vertex"],
                     "vector_ops_per_vertex": c["vector_ops_per_vertex"]})
+    spring = registry.create("mass_spring")
+    spring.prepare(mesh, scenarios.get("upright"))
+    c = count_ops(*spring.frame_update_for_counting())
+    ops.append({"method": "mass_spring", "form": "one explicit substep (springs, pressure, integration)",
+                "flops_per_vertex": c["flops_per_vertex"], "vector_ops_per_vertex": c["vector_ops_per_vertex"]})
+    ops.append({"method": "mass_spring", "form": f"one frame: {spring.substeps} substeps at the stable dt (255 vertices)",
+                "flops_per_vertex": c["flops_per_vertex"] * spring.substeps,
+                "vector_ops_per_vertex": c["vector_ops_per_vertex"] * spring.substeps})
     write_table(out / "ops.csv", ops)
     if progress is not None:
         progress.update(1)

@@ -1,8 +1,16 @@
 """``stiffness`` — cost, stability and result change as the tissue gets stiffer.
 
-Southwell part: every strain scaled by 10⁻³…10⁶ (stiffness scaled by the inverse), and a
-tumour 10–1000× stiffer than its surroundings. Rows record the change of the shot field
-relative to the unscaled case, the solver work and time, and the volume error over a schedule.
+Southwell: every strain scaled by 10⁻³…10⁶ (stiffness scaled by the inverse), and a tumour
+10–1000× stiffer than its surroundings; rows record the change of the shot field relative to the
+unscaled case, the solver work and time, and the volume error over a schedule.
+
+Mass-spring, at each global stiffness scale 10⁰…10⁶ and each tumour stiffness: ``explicit`` at a
+fixed dt (0.9× the stable step of the unscaled lung: where does it blow up?), ``explicit`` with
+dt kept stable (the substeps a frame it needs, √λ_max of M⁻¹K; runs above the substep budget are
+not run, and their cost is extrapolated from the measured cost per substep — marked as such),
+and ``implicit`` (backward Euler, one step a frame; direct and pyamg-CG solves). Rows record the
+status, substeps, time per frame, linear-solver iterations, the volume error and the change of
+the peak displacement field against the unscaled run.
 """
 from __future__ import annotations
 
@@ -21,16 +29,78 @@ DEFAULTS = {
     "tumour_stiffness": [1.0, 10.0, 100.0, 1000.0],
     "southwell_params": {"solver": "sequential"},
     "schedule": "sine",
+    "mass_spring_mesh": "phantom:1000",
+    "mass_spring_scales": [1.0, 10.0, 100.0, 1e3, 1e4, 1e5, 1e6],
+    "mass_spring_schedule": {"name": "ramp", "steps": 3},
+    "mass_spring_max_substeps": 4000,
+}
+
+MASS_SPRING_VARIANTS = {
+    "explicit, fixed dt": {"integrator": "explicit", "dt_mode": "fixed"},
+    "explicit, stable dt": {"integrator": "explicit", "dt_mode": "stable"},
+    "implicit, direct": {"integrator": "implicit", "linear_solver": "direct"},
+    "implicit, pyamg-cg": {"integrator": "implicit", "linear_solver": "cg"},
 }
 
 
 def steps(cfg):
-    return len(cfg["compliance_scales"]) + len(cfg["tumour_stiffness"])
+    per_case = len(MASS_SPRING_VARIANTS)
+    return (len(cfg["compliance_scales"]) + len(cfg["tumour_stiffness"])
+            + per_case * (len(cfg["mass_spring_scales"]) + len(cfg["tumour_stiffness"])))
 
 
 def method_cases(cfg: dict) -> list[tuple[str, dict]]:
     """The (method, params) pairs this experiment runs (the contract test runs each)."""
-    return [("southwell", dict(cfg["southwell_params"]))]
+    return [("southwell", dict(cfg["southwell_params"]))] + [
+        ("mass_spring", _mass_spring_params(v, 1.0, cfg, fixed_dt=1e-3)) for v in MASS_SPRING_VARIANTS.values()]
+
+
+def _mass_spring_params(variant: dict, stiffness: float, cfg: dict, fixed_dt: float) -> dict:
+    params = {**variant, "stiffness": float(stiffness), "max_substeps": int(cfg["mass_spring_max_substeps"])}
+    if variant.get("dt_mode") == "fixed":
+        params["dt"] = float(fixed_dt)
+    return params
+
+
+def _stable_dt_of_unscaled(cfg) -> float:
+    """0.9× the stable explicit step of the unscaled lung: the fixed dt of the study."""
+    from lungbench import registry, scenarios
+    from lungbench.runner import cached_mesh
+
+    method = registry.create("mass_spring")
+    system = method.build(cached_mesh(cfg["mass_spring_mesh"]), scenarios.get("upright"))
+    return 0.9 * system.stable_dt()
+
+
+def _mass_spring_rows(cfg, records, cases, inside) -> list[dict]:
+    """One row per (variant, scale, tumour); the peak displacement field is compared with the
+    same variant's unscaled healthy run."""
+    per_substep = [r["summary"]["frame_median_s"] / r["summary"]["substeps_per_frame"] for r in records
+                   if r["summary"]["status"] == "ok" and r["summary"].get("param_integrator") == "explicit"]
+    cost_per_substep = float(np.median(per_substep)) if per_substep else float("nan")
+    peaks = {c: np.asarray(r["fields"]["peak_displacement"]) for c, r in zip(cases, records)
+             if "peak_displacement" in r.get("fields", {})}
+    rows = []
+    for (variant, scale, tumour), r in zip(cases, records):
+        s = r["summary"]
+        row = {"variant": variant, "scenario": s["scenario"], "stiffness_scale": scale,
+               "tumour_stiffness": tumour or None, "status": s["status"],
+               "substeps_per_frame": s.get("substeps_per_frame"), "dt_s": s.get("dt_s"),
+               "dt_stable_s": s.get("dt_stable_s"), "frame_s": s.get("frame_median_s"), "extrapolated": False,
+               "linear_solves_or_cg_iterations": s.get("implicit_iterations") if "implicit" in variant else None,
+               "max_volume_error": s.get("max_volume_error"), "reason": s.get("reason", "")}
+        if s["status"] == "skipped" and "substeps a frame" in row["reason"]:
+            needed = int(row["reason"].split("needs ")[1].split(" ")[0])
+            row.update(substeps_per_frame=needed, frame_s=needed * cost_per_substep, extrapolated=True)
+        base = peaks.get((variant, 1.0, 0.0))
+        mine = peaks.get((variant, scale, tumour))
+        if base is not None and mine is not None:
+            row["field_change"] = float(np.linalg.norm(mine - base) / np.linalg.norm(base))
+            if tumour:
+                row["tumour_vs_healthy"] = float(np.linalg.norm(mine[inside], axis=1).mean()
+                                                 / np.linalg.norm(base[inside], axis=1).mean())
+        rows.append(row)
+    return rows
 
 
 def run(cfg: dict, out: Path, progress=None, cache_dir=None) -> None:
@@ -39,6 +109,7 @@ def run(cfg: dict, out: Path, progress=None, cache_dir=None) -> None:
     specs = [RunSpec(cfg["mesh"], "southwell", params, "upright", {"compliance_scale": c}, sched)
              for c in cfg["compliance_scales"]]
     records = run_many(specs, cache_dir, progress, capture_fields=True)
+    records_scale = records
     base = np.asarray(next(r for r, c in zip(records, cfg["compliance_scales"]) if c == 1.0)["fields"]["shot"])
     rows = []
     for c, r in zip(cfg["compliance_scales"], records):
@@ -69,7 +140,25 @@ def run(cfg: dict, out: Path, progress=None, cache_dir=None) -> None:
                      "solver_work": s.get("solver_work"), "solver_s": s.get("solver_s"),
                      "max_volume_error": s.get("max_volume_error")})
     write_table(out / "southwell_tumour.csv", rows)
-    summaries, frames = flatten(records)
+    all_records = records_scale + records
+
+    fixed_dt = _stable_dt_of_unscaled(cfg)
+    ms_sched = dict(cfg["mass_spring_schedule"])
+    cases, specs = [], []
+    for scale in cfg["mass_spring_scales"]:
+        for name, variant in MASS_SPRING_VARIANTS.items():
+            cases.append((name, scale, 0.0))  # tumour stiffness 0: no tumour (upright scenario)
+            specs.append(RunSpec(cfg["mass_spring_mesh"], "mass_spring", _mass_spring_params(variant, scale, cfg, fixed_dt),
+                                 "upright", {}, ms_sched))
+    for k in cfg["tumour_stiffness"]:
+        for name, variant in MASS_SPRING_VARIANTS.items():
+            cases.append((name, 1.0, k))
+            specs.append(RunSpec(cfg["mass_spring_mesh"], "mass_spring", _mass_spring_params(variant, 1.0, cfg, fixed_dt),
+                                 "tumour", {"modifier_factor": 1.0 / k}, ms_sched))
+    ms_records = run_many(specs, cache_dir, progress, capture_fields=True)
+    ms_inside = scenarios.get("tumour").fields(cached_mesh(cfg["mass_spring_mesh"])).pathology_factor < 0.5
+    write_table(out / "mass_spring.csv", _mass_spring_rows(cfg, ms_records, cases, ms_inside))
+    summaries, frames = flatten(all_records + ms_records)
     write_table(out / "runs.csv", summaries)
 
 
@@ -80,14 +169,30 @@ def report(folder: Path, figures: Path) -> str:
 
     scale = read_table(folder / "southwell_scale.csv")
     tumour = read_table(folder / "southwell_tumour.csv")
-    fig, ax = plt.subplots(figsize=(5.5, 3.5))
-    ax.loglog(scale.stiffness_scale, scale.solver_work, "o-", label="southwell (strains scaled)")
+    ms_path = folder / "mass_spring.csv"
+    ms = read_table(ms_path) if ms_path.exists() else None
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    ax.loglog(scale.stiffness_scale, scale.solver_s, "o-", label="southwell: shot solve (s, once)")
+    if ms is not None:
+        uniform = ms[ms.scenario == "upright"]
+        for variant, g in uniform.groupby("variant", sort=False):
+            ran = g[g.status == "ok"]
+            line, = ax.loglog(ran.stiffness_scale, ran.frame_s, "o-", label=f"mass_spring {variant}: s a frame")
+            extra = g[g.extrapolated.astype(bool)]
+            if len(extra):
+                ax.loglog(extra.stiffness_scale, extra.frame_s, "o--", mfc="none", color=line.get_color(),
+                          label=f"  (extrapolated: substeps × cost a substep)")
+            bad = g[g.status == "unstable"]
+            if len(bad):
+                ax.plot(bad.stiffness_scale, np.full(len(bad), ran.frame_s.min() if len(ran) else 1e-3), "x",
+                        color=line.get_color(), ms=9, label=f"  unstable ({variant})")
     ax.set_xlabel("stiffness scale")
-    ax.set_ylabel("shot-solve work (edge visits)")
+    ax.set_ylabel("seconds")
     ax.set_title("Cost against stiffness")
-    ax.legend()
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", alpha=0.3)
     save(fig, figures / "stiffness_cost.png")
-    return "\n".join([
+    lines = [
         "### Uniform stiffness scale (Southwell)",
         "",
         scale.to_markdown(index=False, floatfmt=".3g"),
@@ -98,10 +203,60 @@ def report(folder: Path, figures: Path) -> str:
         "",
         tumour.to_markdown(index=False, floatfmt=".3g"),
         "",
-        f"**southwell**: a uniform change of stiffness changes nothing — the shot depends only on "
-        f"strain *ratios* (max change {scale.shot_change.max():.1e}) and costs the same work. A "
-        f"tumour {tumour.tumour_stiffness.max():.0f}× stiffer moves "
-        f"{tumour.shot_in_tumour_vs_healthy.iloc[-1]:.2f}× as much as healthy tissue there, at "
-        f"{tumour.solver_work.iloc[-1] / tumour.solver_work.iloc[0]:.2f}× the solver work: heterogeneity "
-        "costs nothing extra either, so the paper's claim holds for this method.",
-    ])
+    ]
+    if ms is not None:
+        shown = ms.drop(columns=["reason"]).copy()
+        lines += ["### Mass-spring: stiffness scale and a stiff tumour", "",
+                  shown.to_markdown(index=False, floatfmt=".3g"), "",
+                  "`frame_s` is measured where `extrapolated` is false; otherwise it is the substeps the "
+                  "stable step needs times the measured cost of one substep. `field_change`: the peak "
+                  "displacement field against the same variant's unscaled healthy run.", ""]
+    lines += ["### What the numbers say about the paper's stiffness claim", "", *_verdicts(scale, tumour, ms)]
+    return "\n".join(lines)
+
+
+def _verdicts(scale, tumour, ms) -> list[str]:
+    out = [
+        f"- **southwell**: a uniform change of stiffness changes nothing — the shot depends only on strain "
+        f"*ratios* (max change {scale.shot_change.max():.1e}) and costs the same work; a tumour "
+        f"{tumour.tumour_stiffness.max():.0f}× stiffer moves {tumour.shot_in_tumour_vs_healthy.iloc[-1]:.2f}× as "
+        f"much as healthy tissue there, at {tumour.solver_work.iloc[-1] / tumour.solver_work.iloc[0]:.2f}× the "
+        "solver work. The claim holds for this method.",
+    ]
+    if ms is None:
+        return out
+    uni = ms[ms.scenario == "upright"]
+    fixed = uni[uni.variant == "explicit, fixed dt"]
+    blown = fixed[fixed.status == "unstable"].stiffness_scale
+    stable = uni[uni.variant == "explicit, stable dt"]
+    lo, hi = stable.iloc[0], stable.iloc[-1]
+    growth = np.log(hi.substeps_per_frame / lo.substeps_per_frame) / np.log(hi.stiffness_scale / lo.stiffness_scale)
+    out.append(
+        f"- **mass_spring explicit, fixed dt** ({fixed.dt_s.iloc[0]:.2g} s): "
+        + (f"blows up from stiffness ×{blown.min():g} on (status `unstable`, detected in the first frames)."
+           if len(blown) else "stayed stable at every scale tried."))
+    out.append(
+        f"- **mass_spring explicit, stable dt**: the substeps a frame grow as stiffness^{growth:.2f} "
+        f"({int(lo.substeps_per_frame)} at ×{lo.stiffness_scale:g}, {int(hi.substeps_per_frame)} at "
+        f"×{hi.stiffness_scale:g}), i.e. ∝ √k; at ×{hi.stiffness_scale:g} a frame costs "
+        f"{hi.frame_s:.3g} s{' (extrapolated)' if hi.extrapolated else ''} — this is the stiffness problem the "
+        "paper means, and against this baseline its claim holds.")
+    for variant in ("implicit, direct", "implicit, pyamg-cg"):
+        g = uni[(uni.variant == variant) & (uni.status == "ok")]
+        if len(g):
+            out.append(
+                f"- **mass_spring {variant}**: one step a frame at every scale, {g.frame_s.min():.3g}–"
+                f"{g.frame_s.max():.3g} s a frame from ×{g.stiffness_scale.min():g} to ×{g.stiffness_scale.max():g}; "
+                "its cost does not grow with stiffness, so against an implicit integrator the claim does *not* hold "
+                "as a cost argument — what remains is that the strain net needs no linear solve per frame and no "
+                f"time step at all (its volume error is exact; this integrator lags: max volume error "
+                f"{g.max_volume_error.max():.2g} of the tidal volume).")
+    tum = ms[(ms.scenario == "tumour") & (ms.variant == "explicit, stable dt")]
+    if len(tum):
+        t = tum.iloc[-1]
+        out.append(
+            f"- **mass_spring with a tumour ×{t.tumour_stiffness:g}**: the stable explicit step is set by the "
+            f"stiffest spring, so {int(t.substeps_per_frame)} substeps a frame instead of "
+            f"{int(lo.substeps_per_frame)} for the whole lung — heterogeneity costs the explicit baseline what a "
+            "uniform stiffening would.")
+    return out

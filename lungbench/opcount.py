@@ -67,6 +67,12 @@ class CountingArray(np.lib.mixins.NDArrayOperatorsMixin):
     def __getitem__(self, key):
         return CountingArray(self.array[_unwrap(key)], self.counts)
 
+    def __setitem__(self, key, value):
+        self.array[_unwrap(key)] = _unwrap(value)
+
+    def sum(self, axis=None):
+        return np.add.reduce(self, axis=axis)
+
     def reshape(self, *shape):
         return CountingArray(self.array.reshape(*shape), self.counts)
 
@@ -83,9 +89,19 @@ class CountingArray(np.lib.mixins.NDArrayOperatorsMixin):
                 self.counts.record(ufunc, result)
             elif method == "reduce":
                 self.counts.record(ufunc, result, reduced=int(np.size(args[0]) - np.size(result)))
+            elif method == "at":  # ufunc.at(target, indices, values): one operation per value
+                values = np.asarray(args[2]) if len(args) > 2 else np.asarray(args[1])
+                self.counts.record(ufunc, values)
         if isinstance(result, np.ndarray):
             return CountingArray(result, self.counts)
         return result
+
+
+def zeros_like(x):
+    """Zeros shaped like ``x`` that count when ``x`` does (no arithmetic is recorded for them)."""
+    if isinstance(x, CountingArray):
+        return CountingArray(np.zeros(x.shape), x.counts)
+    return np.zeros(np.shape(x))
 
 
 def count_ops(function, args: tuple, n_vertices: int) -> dict:

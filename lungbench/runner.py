@@ -116,6 +116,7 @@ def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
     fields = scenario.fields(mesh)
     status, reason = "ok", ""
     captured = None
+    peak_target = -np.inf
     frame_s: list[float] = []
     try:
         method.compile()
@@ -135,6 +136,9 @@ def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
             row = {"frame": k, "time_s": schedule.times()[k], "frame_s": frame_s[-1]}
             row.update(frame_metrics(mesh, fields, positions, float(target), excursion))
             frames.append(row)
+            if capture_fields and row["status"] == "ok" and target >= peak_target:
+                peak_target = float(target)
+                captured["peak_displacement"] = (np.asarray(positions, dtype=float) - mesh.vertices).tolist()
             if on_frame is not None:
                 on_frame(k, positions, row)
             if row["status"] != "ok":

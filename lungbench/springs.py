@@ -22,6 +22,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .errors import NumericalFailure
+from .opcount import zeros_like
 from .geometry import signed_volume
 
 LINEAR_SOLVERS = ("direct", "cg")
@@ -41,14 +42,14 @@ def substep_for_counting(x, v, i, j, k, rest_length, beta, faces, inv_mass, free
     """One explicit substep written with ``np.add.at`` scatters, for the op-count tracer; a test
     proves it equal to :meth:`MassSpring.step_explicit`."""
     f_e = spring_forces(x, v, i, j, k, rest_length, beta)
-    force = np.zeros(x.shape) * x  # counting zeros of the right shape
+    force = zeros_like(x)
     np.add.at(force, i, f_e)
     np.add.at(force, j, -f_e)
     a, b, c = x[faces[:, 0]], x[faces[:, 1]], x[faces[:, 2]]
-    grad = np.zeros(x.shape) * x
-    np.add.at(grad, faces[:, 0], np.cross(b, c))
-    np.add.at(grad, faces[:, 1], np.cross(c, a))
-    np.add.at(grad, faces[:, 2], np.cross(a, b))
+    grad = zeros_like(x)
+    np.add.at(grad, faces[:, 0], _cross(b, c))
+    np.add.at(grad, faces[:, 1], _cross(c, a))
+    np.add.at(grad, faces[:, 2], _cross(a, b))
     force = force + (p / 6.0) * grad
     accel = force * inv_mass[:, None] - gamma * v
     v_new = (v + dt * accel) * free[:, None]
@@ -237,7 +238,7 @@ class MassSpring:
 
 
 def _cross(a, b):
-    out = np.empty_like(a)
+    out = zeros_like(a)
     out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
     out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
     out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]

@@ -114,7 +114,7 @@ class MassSpringMethod(Method):
                                 np.ones(len(centres), bool)])
         tether = TETHER * float(weight.mean()) if p["anchor"] == "tethers" else 0.0
         system = MassSpring(np.concatenate([mesh.vertices, centres]), springs, weight, masses, mesh.faces, fixed,
-                            beta=p["spring_damping"], tether=tether)
+                            tether=tether)
         # calibrate k0: the static response to unit pressure, with unit k0
         K = -system.stiffness_matrix(clamp=False)
         keep = np.flatnonzero(np.repeat(system.free > 0, 3))
@@ -134,6 +134,8 @@ class MassSpringMethod(Method):
         modal_m = float((np.repeat(masses, 3) * u * u).sum())
         self.breathing_omega = math.sqrt(modal_k / modal_m)
         system.gamma = 2.0 * p["damping"] * self.breathing_omega
+        if p["spring_damping"] > 0:  # a damping ratio at the highest frequency: β = 2ξ/ω_max
+            system.beta = 2.0 * p["spring_damping"] / system.largest_frequency()
         self._mode = mode
         return system
 
