@@ -27,7 +27,13 @@ DEFAULTS = {
     "picture_mesh": "phantom:4000",
     "picture_inhale_ml": 1000.0,
     "repeats": 50,
+    "nurbs_speed_mesh": "phantom:16000",  # vectorized vs geomdl evaluation, per point
+    "geomdl_points": 200,  # points geomdl evaluates (one at a time) for its timing
 }
+
+#: the spline configurations whose point evaluation is counted: (label, representation, degrees)
+SPLINES = [("surface (2,2)", "surface", (2, 2)), ("surface (3,3)", "surface", (3, 3)),
+           ("volume (2,2,2)", "volume", (2, 2, 2)), ("volume (3,3,3)", "volume", (3, 3, 3))]
 
 
 def _southwell(mesh, solver="sequential", **params):
@@ -83,6 +89,11 @@ def run(cfg: dict, out: Path, progress=None) -> None:
             progress.update(1)
     write_table(out / "frame_rates.csv", rates)
 
+    write_table(out / "nurbs_ops.csv", nurbs_op_counts())
+    write_table(out / "nurbs_speed.csv", [nurbs_speed(cfg, kind) for kind in ("volume", "surface")])
+    if progress is not None:
+        progress.update(1)
+
     mesh = load_mesh(cfg["picture_mesh"])
     method = _southwell(mesh)
     inhaled = method.frame(mesh.volume + cfg["picture_inhale_ml"] * ML).copy()
@@ -92,8 +103,61 @@ def run(cfg: dict, out: Path, progress=None) -> None:
         progress.update(1)
 
 
+def nurbs_op_counts(grid: int = 6) -> list[dict]:
+    """Counted operations per point for each spline in :data:`SPLINES`, rational and not: the
+    per-frame evaluation with the basis precomputed (our vectorized evaluator on the tracer) and
+    geomdl's full point evaluation (basis functions included, on counting numbers)."""
+    from lungbench.splines import Direction, count_geomdl_evaluation, evaluate_gathered, geomdl_object, tensor_local
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for label, kind, degrees in SPLINES:
+        directions = [Direction(2 * grid if (kind == "surface" and k == 0) else grid, p,
+                                periodic=(kind == "surface" and k == 0)) for k, p in enumerate(degrees)]
+        n_control = int(np.prod([d.n for d in directions]))
+        control = rng.normal(size=(n_control, 3))
+        params = np.column_stack([d.to_parameter(rng.uniform(0.02, 0.98, 2000)) for d in directions])
+        indices, values = tensor_local(directions, params)
+        for rational in (False, True):
+            weights = np.ones(n_control) if rational else None
+            frame = count_ops(evaluate_gathered, (indices, values, control, weights), len(params))
+            geo = count_geomdl_evaluation(geomdl_object(directions, control, weights), params[:20])
+            division = 3 if rational else 0  # geomdl's final x/w, y/w, z/w: one vector op
+            geo_vector = geo["basis"] + (geo["accumulation"] - division) / geo["dimension"] + (1 if rational else 0)
+            rows.append({"spline": label, "rational": rational, "control_points_per_point": indices.shape[1],
+                         "frame_flops": frame["flops_per_vertex"], "frame_vector_ops": frame["vector_ops_per_vertex"],
+                         "geomdl_flops": geo["total"], "geomdl_basis_flops": geo["basis"],
+                         "geomdl_vector_ops": geo_vector})
+    return rows
+
+
+def nurbs_speed(cfg: dict, representation: str = "volume") -> dict:
+    """Seconds per point: the vectorized per-frame evaluation (B·P, basis precomputed) against
+    geomdl's ``evaluate_single``, in the same run on the same spline."""
+    from lungbench.splines import evaluate, geomdl_object, geomdl_points
+
+    mesh = load_mesh(cfg["nurbs_speed_mesh"])
+    method = registry.create("nurbs", representation=representation)
+    method.prepare(mesh, scenarios.get("upright"))
+    patch = method.patches[0]
+    moved = patch.control + 0.5 * patch.motion
+    ours = time_calls(lambda: evaluate(patch.basis, moved), repeats=cfg["repeats"])
+    obj = geomdl_object(patch.directions, moved)
+    sample = patch.params[:: max(1, len(patch.params) // cfg["geomdl_points"])][: cfg["geomdl_points"]]
+    theirs = time_calls(lambda: geomdl_points(obj, sample), repeats=3, warmup=1, min_total_s=0.0)
+    np.testing.assert_allclose(geomdl_points(obj, sample), evaluate(patch.basis, moved)[:: max(1, len(patch.params)
+                               // cfg["geomdl_points"])][: cfg["geomdl_points"]], atol=1e-9)
+    per_ours = float(np.median(ours)) / len(patch.params)
+    per_theirs = float(np.median(theirs)) / len(sample)
+    degree = method.params["degree"]
+    degrees = ",".join([str(degree)] * len(patch.directions))
+    return {"spline": f"{representation} ({degrees}), {len(patch.control)} control points",
+            "n_vertices": len(patch.params), "vectorized_s_per_point": per_ours, "geomdl_s_per_point": per_theirs,
+            "speedup": per_theirs / per_ours, "geomdl_points_timed": len(sample)}
+
+
 def steps(cfg: dict) -> int:
-    return 2 + len(cfg["frame_rate_sizes"])
+    return 3 + len(cfg["frame_rate_sizes"])
 
 
 def report(folder: Path, figures: Path) -> str:
@@ -143,12 +207,7 @@ def report(folder: Path, figures: Path) -> str:
         "formula (a scalar product shot·s, a scalar-vector product, a vector add); counted as",
         "scalar flops it is 7, and 6 once shot·direction is precombined (2 vector operations).",
     ]
-    nurbs = folder.parent / "nurbs_ops" / "ops.csv"
-    if nurbs.exists():
-        lines += ["", "NURBS point evaluation (see the `nurbs_ops` section):", "",
-                  read_table(nurbs).to_markdown(index=False, floatfmt=".3g")]
-    else:
-        lines += ["", "The NURBS side of \"3 vs 81\" is counted once the `nurbs` method exists (issue 4)."]
+    lines += ["", *_nurbs_section(folder, ops)]
     lines += [
         "",
         "### Frame rate of the per-frame update (NumPy, this machine's CPU)",
@@ -176,3 +235,48 @@ def report(folder: Path, figures: Path) -> str:
                   f"field unchanged to {t.shot_change.max():.1e} relative, at the same solver work: the",
                   "paper's claim holds for a *uniform* stiffness change (see `stiffness` for a stiff tumour)."]
     return "\n".join(lines)
+
+
+def _nurbs_section(folder: Path, ops) -> list[str]:
+    if not (folder / "nurbs_ops.csv").exists():
+        return []
+    t = read_table(folder / "nurbs_ops.csv")
+    speed = read_table(folder / "nurbs_speed.csv")
+    sw = ops[ops.method == "southwell"]
+    paper_form, pre = sw.iloc[0], sw.iloc[-1]
+    vol2 = t[(t.spline == "volume (2,2,2)") & (~t.rational.astype(bool))].iloc[0]
+    surf3 = t[(t.spline == "surface (3,3)") & (t.rational.astype(bool))].iloc[0]
+    return [
+        "#### The NURBS side of \"3 vs 81\" (counted)",
+        "",
+        t.to_markdown(index=False, floatfmt=".4g"),
+        "",
+        "`frame_*`: our per-frame evaluation of a point from moved control points with the basis "
+        "precomputed (`B·P`, rational `B·(wP)/B·w`), through the array tracer. `geomdl_*`: geomdl's own "
+        "evaluator for one point, basis functions included, fed counting numbers through its internal "
+        "data dictionary (`lungbench.splines.count_geomdl_evaluation`); vector ops count a 3- or "
+        "4-coordinate accumulation once and every basis-function flop once.",
+        "",
+        f"Which numbers give the paper's \"3\" and \"81\": the \"3\" is Southwell's own formula in "
+        f"vector operations ({paper_form.vector_ops_per_vertex:g}; {paper_form.flops_per_vertex:g} scalar "
+        f"flops, {pre.flops_per_vertex:g} precombined). No counted spline evaluation gives 81 operations as a "
+        f"whole; 81 is exactly the scalar *multiplications* of a degree-(2,2,2) trivariate point with the basis "
+        f"known (27 control points × 3 coordinates; with the additions it is {vol2.frame_flops:g} flops, "
+        f"{vol2.frame_vector_ops:g} vector ops, and {vol2.geomdl_flops:g} flops in geomdl with its basis). "
+        f"A bicubic NURBS surface point — the NCAT/XCAT representation — costs {surf3.frame_flops:g} flops with "
+        f"the basis precomputed and {surf3.geomdl_flops:g} in geomdl. The honest ratio for a frame is therefore "
+        f"between {t.frame_flops.min() / pre.flops_per_vertex:.0f}× and {t.geomdl_flops.max() / pre.flops_per_vertex:.0f}× "
+        f"in scalar flops (precombined Southwell against these splines), not a fixed 27×. If the control points "
+        "move only along one precomputed field (as in lungbench's `nurbs` method), the spline's per-frame "
+        "cost collapses to the same 2 vector operations as Southwell's, since `B·D` can be precomputed too.",
+        "",
+        "Speed of the vectorized evaluator (a SciPy sparse product with the basis precomputed) against "
+        "geomdl's `evaluate_single` on the same spline, same run, same results (checked to 1e-9 mm):",
+        "",
+        speed.to_markdown(index=False, floatfmt=".3g"),
+        "",
+        *[f"- {r.spline}: {r.vectorized_s_per_point * 1e9:.3g} ns a point against {r.geomdl_s_per_point * 1e6:.3g} µs, "
+          f"**{r.speedup:,.0f}×**" + ("" if r.speedup >= 1000 else " — short of 1000×: both costs grow with the "
+          "(p+1)^d control points a point reads, and the sparse product is memory-bound on the basis it stores")
+          for r in speed.itertuples()],
+    ]

@@ -117,3 +117,41 @@ def count_ops(function, args: tuple, n_vertices: int) -> dict:
         "vector_ops": counts.vector_ops,
         "result": _unwrap(result),
     }
+
+
+class CountingFloat:
+    """A float that counts its arithmetic (+ − × ÷, negation) into ``counts.flops``; comparisons
+    and ``float()`` are free. For scalar code such as geomdl's evaluators."""
+
+    __slots__ = ("value", "counts")
+
+    def __init__(self, value, counts: OpCounts):
+        self.value = float(value)
+        self.counts = counts
+
+    def _make(self, value):
+        self.counts.flops += 1
+        return CountingFloat(value, self.counts)
+
+    @staticmethod
+    def _v(x):
+        return x.value if isinstance(x, CountingFloat) else x
+
+    def __add__(self, o): return self._make(self.value + self._v(o))
+    def __radd__(self, o): return self._make(self._v(o) + self.value)
+    def __sub__(self, o): return self._make(self.value - self._v(o))
+    def __rsub__(self, o): return self._make(self._v(o) - self.value)
+    def __mul__(self, o): return self._make(self.value * self._v(o))
+    def __rmul__(self, o): return self._make(self._v(o) * self.value)
+    def __truediv__(self, o): return self._make(self.value / self._v(o))
+    def __rtruediv__(self, o): return self._make(self._v(o) / self.value)
+    def __neg__(self): return self._make(-self.value)
+    def __float__(self): return self.value
+    def __abs__(self): return CountingFloat(abs(self.value), self.counts)
+    def __lt__(self, o): return self.value < self._v(o)
+    def __le__(self, o): return self.value <= self._v(o)
+    def __gt__(self, o): return self.value > self._v(o)
+    def __ge__(self, o): return self.value >= self._v(o)
+    def __eq__(self, o): return self.value == self._v(o)
+    def __hash__(self): return hash(self.value)
+    def __repr__(self): return f"CountingFloat({self.value})"

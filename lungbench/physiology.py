@@ -205,3 +205,24 @@ def compute_fields(mesh: Mesh, scenario: Scenario) -> ScenarioFields:
         max_deformation_centroid=np.array(centroids),
         gravity=g,
     )
+
+
+def point_compliance(mesh: Mesh, scenario: Scenario, points: np.ndarray, label: int = 0) -> np.ndarray:
+    """The compliance (initial strain × pathology factor) at arbitrary ``points``, measured in
+    lung ``label``'s frame exactly as :func:`compute_fields` does for its vertices (distance ratio
+    from the most dependent band's centroid, height along gravity; both clipped to [0, 1]).
+    Used by methods whose unknowns are not vertices (NURBS control points)."""
+    x = mesh.vertices[mesh.components == label]
+    g = scenario.gravity
+    depth = x @ g
+    extent = depth.max() - depth.min()
+    h_vertices = (depth.max() - depth) / extent if extent > 0 else np.zeros(len(x))
+    c = x[h_vertices <= scenario.band_fraction].mean(axis=0)
+    reach = np.linalg.norm(x - c, axis=1).max()
+    points = np.asarray(points, dtype=float)
+    r = np.clip(np.linalg.norm(points - c, axis=1) / reach, 0.0, 1.0) if reach > 0 else np.zeros(len(points))
+    h = np.clip((depth.max() - points @ g) / extent, 0.0, 1.0) if extent > 0 else np.zeros(len(points))
+    factor = np.full(len(points), scenario.compliance_scale)
+    for m in scenario.modifiers:
+        factor *= m.apply(points, h)
+    return strain_curve(r) * factor
