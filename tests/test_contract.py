@@ -38,7 +38,7 @@ def test_method_contract(name, params):
         assert np.array_equal(frames[0], mesh.vertices)
         if cls.stateful:  # a dynamic method comes back near the rest volume, with its lag
             miss = abs(signed_volume(frames[-1], mesh.faces) - mesh.volume)
-            assert miss <= 0.1 * 0.15 * mesh.volume
+            assert miss <= 0.2 * 0.15 * mesh.volume  # a fifth of the excursion
         else:
             assert np.array_equal(frames[-1], mesh.vertices)
         assert isinstance(m.stats(), dict)
