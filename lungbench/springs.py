@@ -221,9 +221,7 @@ class MassSpring:
             dv[keep] = spla.spsolve(A.tocsc(), rhs[keep])
             self.implicit_iterations += 1
         elif solver == "cg":
-            import pyamg
-
-            ml = pyamg.smoothed_aggregation_solver(A, B=None, max_coarse=500)
+            ml = deterministic_amg(A)
             count = [0]
             sol, info = spla.cg(A, rhs[keep], rtol=tol, atol=0.0, maxiter=5000, M=ml.aspreconditioner(),
                                 callback=lambda _: count.__setitem__(0, count[0] + 1))
@@ -235,6 +233,19 @@ class MassSpring:
             raise ValueError(f"unknown linear solver {solver!r}; valid: {', '.join(LINEAR_SOLVERS)}")
         self.v += dv.reshape(-1, 3)
         self.x += dt * self.v
+
+
+def deterministic_amg(A):
+    """pyamg's smoothed-aggregation hierarchy for A, built the same way every time (pyamg draws
+    its spectral-radius estimates from NumPy's global generator: seed it, then restore it)."""
+    import pyamg
+
+    state = np.random.get_state()
+    try:
+        np.random.seed(0)
+        return pyamg.smoothed_aggregation_solver(A, max_coarse=500)
+    finally:
+        np.random.set_state(state)
 
 
 def _cross(a, b):
