@@ -243,7 +243,7 @@ def deterministic_amg(A):
     state = np.random.get_state()
     try:
         np.random.seed(0)
-        return pyamg.smoothed_aggregation_solver(A, max_coarse=500)
+        return pyamg.smoothed_aggregation_solver(A, max_coarse=500, coarse_solver="splu")
     finally:
         np.random.set_state(state)
 

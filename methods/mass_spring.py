@@ -45,6 +45,7 @@ import numpy as np
 import scipy.sparse.linalg as spla
 
 from lungbench.errors import NumericalFailure, SkipRun, Unstable, UserError
+from lungbench.anatomy import hilum_vertices
 from lungbench.method import Method
 from lungbench.registry import register
 from lungbench.schedules import ML
@@ -55,7 +56,6 @@ LUNG_DENSITY = 0.35e-3 / 1e6
 #: healthy static lung compliance, mm³/MPa per mm³ of rest volume: 0.2 L/cmH₂O for 2.5 L
 COMPLIANCE_PER_VOLUME = (0.2e6 / 98.0665e-6) / 2.5e6
 CMH2O = 98.0665e-6  # MPa
-HILUM_FRACTION = 0.02
 TETHER = 1e-3
 SAFETY = 0.9
 TAU_I = 0.05  # s, integral time of the pressure controller
@@ -238,19 +238,3 @@ class MassSpringMethod(Method):
         args = (s.x.copy(), s.v.copy(), s.i, s.j, s.k, s.rest_length, s.beta, s.faces, s.inv_mass, s.free, s.gamma,
                 0.001, self.dt)
         return substep_for_counting, args, self.mesh.n_vertices
-
-
-def hilum_vertices(mesh) -> np.ndarray:
-    """Each lung's ``HILUM_FRACTION`` of vertices nearest its medial point at mid-height."""
-    fixed = np.zeros(mesh.n_vertices, dtype=bool)
-    middle = mesh.vertices.mean(axis=0)
-    for label in range(mesh.n_components):
-        idx = np.flatnonzero(mesh.components == label)
-        V = mesh.vertices[idx]
-        c = V.mean(axis=0)
-        medial = -1.0 if c[0] > middle[0] or (mesh.n_components == 1 and c[0] > 0) else 1.0
-        point = np.array([V[:, 0].min() if medial < 0 else V[:, 0].max(), c[1], c[2]])
-        count = max(3, int(round(HILUM_FRACTION * len(idx))))
-        nearest = np.argsort(np.linalg.norm(V - point, axis=1), kind="stable")[:count]
-        fixed[idx[nearest]] = True
-    return fixed

@@ -10,16 +10,20 @@ from ..errors import SkipRun, UserError
 
 
 @contextlib.contextmanager
-def _native_stderr_silenced():
+def native_output_silenced(fds=(1, 2)):
+    """Silence what native code writes to the process's stdout/stderr file descriptors."""
+    sys.stdout.flush()
     sys.stderr.flush()
-    saved = os.dup(2)
+    saved = [os.dup(fd) for fd in fds]
     try:
         with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), 2)
+            for fd in fds:
+                os.dup2(devnull.fileno(), fd)
             yield
     finally:
-        os.dup2(saved, 2)
-        os.close(saved)
+        for fd, copy in zip(fds, saved):
+            os.dup2(copy, fd)
+            os.close(copy)
 
 
 @functools.lru_cache(maxsize=None)
@@ -32,7 +36,7 @@ def warp():
     level = os.environ.get("LUNGBENCH_WARP_LOG", "error").upper()
     wp.config.log_level = getattr(wp, f"LOG_{level}", wp.LOG_ERROR)
     if level == "ERROR":
-        with _native_stderr_silenced():  # the driver probe prints from native code
+        with native_output_silenced((2,)):  # the driver probe prints from native code
             wp.init()
     else:
         wp.init()

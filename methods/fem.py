@@ -1,0 +1,100 @@
+"""``fem`` — the linear-elastic reference (scikit-fem on a TetGen mesh of the lung).
+
+The lung is a linear elastic solid (:mod:`lungbench.elasticity`): P1 (or P2) tetrahedra,
+Young's modulus per tetrahedron from the scenario's compliance at its nodes,
+``E = young_kpa · mean(S) / S`` (compliant tissue is soft; parenchyma is of the order of kPa),
+Poisson ratio ``poisson``, loaded by a uniform outward traction on the pleural surface (the
+transpulmonary pressure), with rigid motion removed by fixing the hilum (``constraint = hilum``)
+or by minimal constraints (``constraint = minimal``: no support reactions at all). The problem
+is linear, so one solve gives the displacement per unit pressure; a frame scales it with the
+shared exact cubic volume control. Meshes above ``max_vertices`` are skipped with the reason
+(interpolating from a coarser tet mesh of the same shape is not implemented yet).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from lungbench.anatomy import hilum_vertices
+from lungbench.elasticity import solve_traction, tet_mesh
+from lungbench.errors import UserError
+from lungbench.linear_motion import LinearMotion
+from lungbench.method import Method
+from lungbench.physiology import point_compliance
+from lungbench.registry import register
+from lungbench.volume_control import VOLUME_CONTROLS
+
+UNIT_PRESSURE = 1e-4  # MPa (1 cmH₂O ≈ 0.98e-4 MPa); the frame's s scales it
+
+
+@register
+class Fem(Method):
+    name = "fem"
+    description = "linear-elastic reference: scikit-fem P1/P2 on a TetGen mesh, pleural traction"
+    parameters = {
+        "order": [1, 2],
+        "poisson": [0.4, 0.3, 0.45],
+        "young_kpa": [3.0],
+        "constraint": ["hilum", "minimal"],
+        "max_vertices": [70000],
+        "volume_control": list(VOLUME_CONTROLS),
+    }
+
+    def validate(self):
+        p = self.params
+        if p["order"] not in (1, 2):
+            raise UserError(f"fem: order must be 1 or 2; got {p['order']}")
+        if not 0.0 <= p["poisson"] < 0.5:
+            raise UserError(f"fem: poisson must be in [0, 0.5); got {p['poisson']}")
+        if not p["young_kpa"] > 0:
+            raise UserError(f"fem: young_kpa must be > 0; got {p['young_kpa']}")
+        if p["constraint"] == "minimal" and p["order"] != 1:
+            raise UserError("fem: constraint=minimal is implemented for order=1")
+
+    def skip(self, mesh, scenario):
+        if mesh.n_vertices > self.params["max_vertices"]:
+            return True, (f"fem: {mesh.n_vertices} vertices is above max_vertices={self.params['max_vertices']} "
+                          "(tet-meshing and solving that takes too long); raise max_vertices to run it")
+        return False, ""
+
+    def prepare(self, mesh, scenario):
+        p = self.params
+        t0 = time.perf_counter()
+        self.tet = tet_mesh(mesh.vertices, mesh.faces)
+        self.mesh_s = time.perf_counter() - t0
+        nodes = self.tet.nodes
+        # each node belongs to the lung of its nearest surface vertex
+        _, nearest = cKDTree(mesh.vertices).query(nodes)
+        label = mesh.components[nearest]
+        S = np.empty(len(nodes))
+        for c in range(mesh.n_components):
+            S[label == c] = point_compliance(mesh, scenario, nodes[label == c], c)
+        S_tet = S[self.tet.tets].mean(axis=1)
+        young = p["young_kpa"] * 1e-3 * S_tet.mean() / S_tet  # MPa
+        fixed = np.flatnonzero(hilum_vertices(mesh)) if p["constraint"] == "hilum" else None
+        t0 = time.perf_counter()
+        self.solution = solve_traction(self.tet, young, p["poisson"], UNIT_PRESSURE, fixed, order=p["order"])
+        self.solve_s = time.perf_counter() - t0
+        self.young = young
+        surface = self.solution.displacement[: mesh.n_vertices]
+        self.motion = LinearMotion(mesh.vertices, surface, mesh.faces, p["volume_control"])
+
+    def frame(self, target_volume):
+        return self.motion.frame(target_volume)
+
+    def stats(self):
+        sol = self.solution
+        return {"n_tets": int(len(self.tet.tets)), "n_dofs": sol.n_dofs, "min_dihedral_deg": self.tet.min_dihedral_deg,
+                "linear_solver": sol.solver, "solver_iterations": sol.iterations, "tet_mesh_s": self.mesh_s,
+                "solve_s": self.solve_s, "volume_per_unit_pressure_ml": self.motion.control.rate / 1000.0}
+
+    def fields(self):
+        return {"displacement_per_unit_pressure": np.linalg.norm(self.motion.velocity, axis=1)}
+
+    def frame_update_for_counting(self):
+        from lungbench.linear_motion import precombined_update
+
+        m = self.motion
+        return precombined_update, (m.rest, m.velocity, 0.5), len(m.rest)

@@ -1,0 +1,98 @@
+"""The FEM reference against known answers: the patch test, Lamé's thick sphere with its
+convergence rate, a stiff inclusion, and mirror symmetry."""
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+
+from lungbench import registry, scenarios
+from lungbench.elasticity import solve_traction, tet_mesh
+from lungbench.mesh import Mesh
+
+
+def sphere_surface(n, radius, inward=False):
+    k = np.arange(n) + 0.5
+    polar = np.arccos(1 - 2 * k / n)
+    azimuth = np.pi * (1 + 5**0.5) * k
+    V = radius * np.column_stack([np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar), np.cos(polar)])
+    F = ConvexHull(V).simplices
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    outward = np.einsum("ij,ij->i", np.cross(b - a, c - a), a) > 0
+    F[~outward] = F[~outward][:, ::-1]
+    return V, (F[:, ::-1] if inward else F)
+
+
+def test_patch_test_uniform_traction_gives_uniform_strain(phantom):
+    mesh = phantom("phantom:1000")
+    tet = tet_mesh(mesh.vertices, mesh.faces)
+    E, nu, p = 3e-3, 0.4, 1e-4
+    u = solve_traction(tet, np.full(len(tet.tets), E), nu, p, fixed_nodes=None).displacement
+    strain = p * (1 - 2 * nu) / E
+    exact = strain * (tet.nodes - tet.nodes.mean(axis=0))
+    assert np.abs(u - exact).max() <= 1e-9 * np.abs(exact).max()
+
+
+def lame_error(n_outer, a=1.0, b=2.0, E=1.0, nu=0.3, p=1.0):
+    Vo, Fo = sphere_surface(n_outer, b)
+    Vi, Fi = sphere_surface(max(n_outer // 4, 20), a, inward=True)
+    V = np.vstack([Vo, Vi])
+    F = np.vstack([Fo, Fi + len(Vo)])
+    h = b * np.sqrt(4 * np.pi / n_outer)
+    tet = tet_mesh(V, F, max_volume=h**3 / 6, cache=False)
+    centre = tet.nodes[tet.tets].mean(axis=1)
+    tets = tet.tets[np.linalg.norm(centre, axis=1) > a]  # drop the cavity TetGen filled too
+    used = np.unique(tets)
+    remap = -np.ones(len(tet.nodes), dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    from lungbench.elasticity import TetMesh
+
+    shell = TetMesh(tet.nodes[used], remap[tets], 0)
+    inner = lambda mid: np.linalg.norm(mid, axis=0) < 0.5 * (a + b)  # noqa: E731 - the loaded facets
+    u = solve_traction(shell, np.full(len(shell.tets), E), nu, -p, fixed_nodes=None, loaded=inner).displacement
+    r = np.linalg.norm(shell.nodes, axis=1)
+    exact_r = p * a**3 / (E * (b**3 - a**3)) * ((1 - 2 * nu) * r + (1 + nu) * b**3 / (2 * r**2))
+    exact = exact_r[:, None] * shell.nodes / r[:, None]
+    return h, float(np.sqrt(((u - exact) ** 2).sum(axis=1).mean()) / np.sqrt((exact**2).sum(axis=1).mean()))
+
+
+def test_thick_walled_sphere_converges_at_the_expected_rate():
+    hs, errors = zip(*[lame_error(n) for n in (150, 400, 1100)])
+    rate = np.polyfit(np.log(hs), np.log(errors), 1)[0]
+    assert errors[-1] < errors[0]
+    assert 1.5 <= rate <= 3.0, (hs, errors, rate)  # P1 with a faceted boundary: O(h²)
+
+
+def test_a_stiff_inclusion_displaces_less(phantom):
+    mesh = phantom("phantom:1000")
+    fields = scenarios.get("tumour").fields(mesh)
+    inside = fields.pathology_factor < 0.5
+    healthy, stiff = registry.create("fem"), registry.create("fem")
+    healthy.prepare(mesh, scenarios.get("upright"))
+    stiff.prepare(mesh, scenarios.get("tumour").replace(modifier_factor=0.01))
+    target = mesh.volume * 1.1
+    u_h = np.linalg.norm(healthy.frame(target).copy() - mesh.vertices, axis=1)
+    u_s = np.linalg.norm(stiff.frame(target).copy() - mesh.vertices, axis=1)
+    assert u_s[inside].mean() < 0.8 * u_h[inside].mean()
+
+
+def test_a_mirrored_mesh_gives_the_mirrored_field(phantom):
+    from lungbench.anatomy import hilum_vertices
+    from lungbench.elasticity import TetMesh
+
+    mesh = phantom("phantom:1000")
+    tet = tet_mesh(mesh.vertices, mesh.faces)
+    centre = tet.nodes[tet.tets].mean(axis=1)
+    young = 3e-3 * (1.0 + 0.5 * np.tanh(centre[:, 0] / 20.0) + 0.3 * np.cos(centre[:, 2] / 30.0))  # not symmetric
+    fixed = np.flatnonzero(hilum_vertices(mesh))
+    flip = np.array([-1.0, 1.0, 1.0])
+    mirrored = TetMesh(tet.nodes * flip, tet.tets[:, [1, 0, 2, 3]], tet.n_surface)
+    u = solve_traction(tet, young, 0.4, 1e-4, fixed).displacement
+    v = solve_traction(mirrored, young, 0.4, 1e-4, fixed).displacement
+    np.testing.assert_allclose(v * flip, u, atol=1e-8 * np.abs(u).max())
+
+
+@pytest.mark.parametrize("bad", [{"poisson": 0.5}, {"young_kpa": -1.0}, {"order": 3}])
+def test_out_of_range_parameters_are_refused(bad):
+    from lungbench.errors import UserError
+
+    with pytest.raises(UserError, match="fem"):
+        registry.create("fem", **bad)
