@@ -19,7 +19,7 @@ from .errors import UserError, unknown_name
 from .results import write_json
 from .sysinfo import gpu_name, metadata
 
-EXPERIMENTS = ("paper_claims", "convergence", "stiffness", "scaling")
+EXPERIMENTS = ("paper_claims", "convergence", "stiffness", "scaling", "accuracy", "pathology")
 
 
 def experiment(name: str):

@@ -52,3 +52,15 @@ def frame_metrics(mesh: Mesh, fields: ScenarioFields, positions: np.ndarray, tar
         "mean_triangle_quality": float(quality.mean()),
         "smoothness": umbrella_laplacian_norm(mesh, u),
     }
+
+
+def field_comparison(u: np.ndarray, reference: np.ndarray) -> dict:
+    """``fem_nrmse`` = ‖u − u_ref‖ / ‖u_ref‖ over the surface vertices and the angle (degrees)
+    between the two displacement fields as vectors of all vertices."""
+    ref_norm = float(np.linalg.norm(reference))
+    norm = float(np.linalg.norm(u))
+    if ref_norm == 0.0:
+        return {"fem_nrmse": 0.0 if norm == 0.0 else float("inf"), "fem_angle_deg": 0.0}
+    cos = float(np.vdot(u, reference)) / (norm * ref_norm) if norm > 0 else 1.0
+    return {"fem_nrmse": float(np.linalg.norm(u - reference)) / ref_norm,
+            "fem_angle_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))}

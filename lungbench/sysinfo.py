@@ -7,7 +7,7 @@ import subprocess
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-PACKAGES = ("numpy", "scipy", "warp-lang", "meshio", "pandas", "matplotlib", "scikit-fem", "geomdl")
+PACKAGES = ("numpy", "scipy", "warp-lang", "meshio", "pandas", "matplotlib", "scikit-fem", "geomdl", "pyamg", "tetgen")
 
 
 def _cpu_model() -> str:

@@ -1,0 +1,96 @@
+"""``accuracy`` — every method against the FEM reference on the phantom at two resolutions,
+over a tidal schedule: fem_nrmse and field angle per frame (same target volume), volume error,
+apex/base ratio, mesh quality, smoothness; and per-method maps of |u − u_fem| at peak inhalation.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from lungbench.compare import against_reference
+from lungbench.results import read_table, write_table
+from lungbench.runner import RunSpec, cached_mesh
+
+NAME = "accuracy"
+TITLE = "Accuracy against the FEM reference"
+DEFAULTS = {
+    "meshes": ["phantom:1000", "phantom:4000"],
+    "scenario": "upright",
+    "schedule": {"name": "sine"},
+    "reference": {"method": "fem", "params": {}},
+    "methods": [],  # [{method, params}]
+}
+COLUMNS = ["mesh", "short_label", "status", "mean_fem_nrmse", "peak_fem_nrmse", "peak_fem_angle_deg", "max_volume_error",
+           "peak_apex_base_ratio", "max_flipped_triangles", "peak_min_triangle_quality", "peak_smoothness", "prepare_s",
+           "frame_median_s"]
+
+
+def _specs(cfg, mesh):
+    return [RunSpec(mesh, e["method"], dict(e.get("params", {})), cfg["scenario"], {}, dict(cfg["schedule"]))
+            for e in cfg["methods"]]
+
+
+def method_cases(cfg: dict) -> list[tuple[str, dict]]:
+    return [(e["method"], dict(e.get("params", {}))) for e in cfg["methods"] + [cfg["reference"]]]
+
+
+def steps(cfg: dict) -> int:
+    return len(cfg["meshes"]) * (len(cfg["methods"]) + 1)
+
+
+def run(cfg: dict, out: Path, progress=None) -> None:
+    summaries, frames, pictures = [], [], {}
+    for mesh in cfg["meshes"]:
+        ref = cfg["reference"]
+        reference = RunSpec(mesh, ref["method"], dict(ref.get("params", {})), cfg["scenario"], {}, dict(cfg["schedule"]))
+        s, f, peaks = against_reference(_specs(cfg, mesh), reference, progress)
+        summaries += s
+        frames += f
+        if mesh == cfg["meshes"][-1]:
+            labels = list(peaks)
+            ref_u = peaks[labels[0]] if labels else None  # the reference runs first
+            for label in labels[1:]:
+                pictures[label] = np.linalg.norm(peaks[label] - ref_u, axis=1)
+    write_table(out / "summary.csv", [{c: s.get(c) for c in COLUMNS} for s in summaries])
+    write_table(out / "frames.csv", frames)
+    mesh = cached_mesh(cfg["meshes"][-1])
+    np.savez_compressed(out / "difference_maps.npz", vertices=mesh.vertices, faces=mesh.faces,
+                        labels=np.array(list(pictures)), values=np.array(list(pictures.values())))
+
+
+def report(folder: Path, figures: Path) -> str:
+    import matplotlib.pyplot as plt
+
+    from lungbench.plotting import draw_surface, save
+
+    summary = read_table(folder / "summary.csv")
+    data = np.load(folder / "difference_maps.npz")
+    labels, values = list(data["labels"]), data["values"]
+    top = float(values.max()) if values.size else 1.0
+    fig = plt.figure(figsize=(3.2 * len(labels), 3.6))
+    for k, (label, v) in enumerate(zip(labels, values)):
+        ax = fig.add_subplot(1, len(labels), k + 1, projection="3d")
+        draw_surface(ax, data["vertices"], data["faces"], v, 0.0, top, cmap="magma")
+        ax.set_title(label, fontsize=7)
+    fig.suptitle(f"|u − u_fem| at peak inhalation (mm, one scale 0–{top:.2g})")
+    save(fig, figures / "accuracy_maps.png")
+    fem = summary[summary.short_label.str.startswith("fem")]
+    lines = [
+        summary.to_markdown(index=False, floatfmt=".3g"),
+        "",
+        "`mean_fem_nrmse`: ‖u − u_fem‖/‖u_fem‖ over the surface vertices, averaged over the frames away "
+        "from rest; `peak_*`: at peak inhalation. Every method is driven by the same schedule, so each frame "
+        "compares equal volumes.",
+        "",
+        "![difference maps](figures/accuracy_maps.png)",
+        "",
+    ]
+    if len(fem):
+        lines.append(f"FEM reference: {int(len(fem))} meshes; apex/base ratio at peak "
+                     f"{', '.join(f'{v:.2f}' for v in fem.peak_apex_base_ratio)} (upright: the base moves more).")
+    best = summary[~summary.short_label.str.startswith("fem")].sort_values("mean_fem_nrmse")
+    if len(best):
+        b = best.iloc[0]
+        lines.append(f"Closest to FEM: `{b.short_label}` on {b['mesh']} (mean fem_nrmse {b.mean_fem_nrmse:.2f}).")
+    return "\n".join(lines)
