@@ -72,7 +72,7 @@ def _run_ladder(cfg, runs, progress) -> list[dict]:
                 summary["label"] = summary["short_label"]
                 rows.append({k: summary.get(k) for k in ("label", "method", "n_vertices", "status", "reason", "prepare_s",
                                                          "frame_median_s", "frame_p95_s", "solver_iterations",
-                                                         "solver_s", "max_volume_error")})
+                                                         "solver_s", "max_volume_error", "substeps_per_frame")})
                 for key in ("param_backend", "param_device", "param_solver", "param_integrator"):
                     if key in summary:
                         rows[-1][key.removeprefix("param_")] = summary[key]
@@ -193,8 +193,10 @@ def _plot(rows, figures: Path, name: str, title: str) -> str:
 def _ladder_table(rows) -> str:
     shown = rows.copy()
     shown["frame_ms"] = shown.frame_median_s * 1e3
-    cols = [c for c in ("label", "n_vertices", "status", "prepare_s", "frame_ms", "solver_iterations",
-                        "max_volume_error") if c in shown]
+    if "substeps_per_frame" in shown:
+        shown["substep_ms"] = shown.frame_ms / shown.substeps_per_frame
+    cols = [c for c in ("label", "n_vertices", "status", "prepare_s", "frame_ms", "substeps_per_frame", "substep_ms",
+                        "solver_iterations", "max_volume_error") if c in shown]
     table = shown[shown.status == "ok"][cols]
     skipped = shown[shown.status != "ok"]
     text = table.to_markdown(index=False, floatfmt=".3g")

@@ -131,4 +131,5 @@ def test_cli_mesh_info_and_deform(tmp_path):
     assert "displacement" in first.point_data
     np.testing.assert_allclose(first.points - first.point_data["displacement"], lung_phantom(255).vertices, atol=1e-9)
     p = _cli("methods")
-    assert p.returncode == 0 and p.stdout.startswith("southwell")
+    assert p.returncode == 0
+    assert [line.split()[0] for line in p.stdout.splitlines()] == ["fem", "mass_spring", "nurbs", "southwell"]
