@@ -152,7 +152,7 @@ def run(cfg: dict, out: Path, progress=None, gpu: bool = False) -> None:
     write_table(out / "solve.csv", _solve_rows(cfg, progress))
 
 
-def fitted_slopes(rows, x="n_vertices", ys=("prepare_s", "frame_median_s"), min_n: int = 10_000) -> list[dict]:
+def fitted_slopes(rows, x="n_vertices", ys=("prepare_s", "frame_median_s"), min_n: int = 4_000) -> list[dict]:
     """Least-squares log-log slope of each timing against n, per label, over n ≥ ``min_n``
     (below it fixed overheads dominate)."""
     out = []
@@ -215,7 +215,7 @@ def report(folder: Path, figures: Path) -> str:
         "",
         _ladder_table(rows),
         "",
-        "Fitted log-log slopes (n ≥ 10 000; 1 = linear):",
+        "Fitted log-log slopes (n ≥ 4 000; 1 = linear):",
         "",
         slopes.to_markdown(index=False, floatfmt=".2f"),
         "",

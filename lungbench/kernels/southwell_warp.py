@@ -108,18 +108,25 @@ class DeviceMotion:
 
 
 # ---- shooting -------------------------------------------------------------------------------
+@wp.func
+def gather(indptr: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), b: wp.array(dtype=wp.float64),
+           values: wp.array(dtype=wp.float64), i: int):
+    """``Σ_{j∈N(i)} b_j·values_j``: the matrix-free part of ``(Eᵀ·values)_i``."""
+    total = wp.float64(0.0)
+    for k in range(indptr[i], indptr[i + 1]):
+        j = indices[k]
+        total += b[j] * values[j]
+    return total
+
+
 @wp.kernel
 def jacobi_sweep(indptr: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), a: wp.array(dtype=wp.float64),
                  b: wp.array(dtype=wp.float64), unshot: wp.array(dtype=wp.float64), shot: wp.array(dtype=wp.float64),
                  unshot_next: wp.array(dtype=wp.float64)):
     """Every vertex shoots at once: ``shot += unshot``; ``unshot ← Eᵀ·unshot``."""
     i = wp.tid()
-    total = wp.float64(0.0)
-    for k in range(indptr[i], indptr[i + 1]):
-        j = indices[k]
-        total += b[j] * unshot[j]
     shot[i] = shot[i] + unshot[i]
-    unshot_next[i] = a[i] * total
+    unshot_next[i] = a[i] * gather(indptr, indices, b, unshot, i)
 
 
 @wp.kernel
@@ -149,12 +156,8 @@ def southwell_shoot(indptr: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp
     """Parallel Southwell, step 2: shooters add their force to their shot; every vertex gathers
     what its shooting neighbours hand it: ``unshot += Eᵀ·amount − amount``."""
     i = wp.tid()
-    total = wp.float64(0.0)
-    for k in range(indptr[i], indptr[i + 1]):
-        j = indices[k]
-        total += b[j] * amount[j]
     shot[i] = shot[i] + amount[i]
-    unshot[i] = unshot[i] - amount[i] + a[i] * total
+    unshot[i] = unshot[i] - amount[i] + a[i] * gather(indptr, indices, b, amount, i)
 
 
 @wp.kernel
@@ -168,11 +171,7 @@ def shooting_residual(indptr: wp.array(dtype=wp.int32), indices: wp.array(dtype=
                       result: wp.array(dtype=wp.float64)):
     """``max |f + Eᵀ·shot − shot|``: the true residual (the unshot force of the shot field)."""
     i = wp.tid()
-    total = wp.float64(0.0)
-    for k in range(indptr[i], indptr[i + 1]):
-        j = indices[k]
-        total += b[j] * shot[j]
-    wp.atomic_max(result, 0, wp.abs(force + a[i] * total - shot[i]))
+    wp.atomic_max(result, 0, wp.abs(force + a[i] * gather(indptr, indices, b, shot, i) - shot[i]))
 
 
 def gather_weights(adjacency: sp.csr_matrix, strain: np.ndarray, rho: float, reading: str) -> tuple[np.ndarray, np.ndarray]:
