@@ -43,6 +43,8 @@ def cmd_mesh_info(args) -> int:
     from .loading import load_mesh
     from .schedules import ML
 
+    from .loading import volume_note
+
     mesh = load_mesh(args.path, units=args.units)
     lo, hi = mesh.bounding_box
     r = mesh.edge_report
@@ -59,44 +61,71 @@ def cmd_mesh_info(args) -> int:
         print(f"  lung {label}:    {mesh.component_submesh(label).volume / ML:.2f} mL")
     print(f"area:        {mesh.area / 100:.2f} cm^2")
     print(f"bounding box: [{lo[0]:.1f}, {lo[1]:.1f}, {lo[2]:.1f}] .. [{hi[0]:.1f}, {hi[1]:.1f}, {hi[2]:.1f}] mm")
+    note = volume_note(mesh, args.units)
+    print(f"volume check: {note or 'plausible for a lung (50 mL to 10 L each)'}")
     return 0
+
+
+def _lung_shares(text):
+    if text is None:
+        return None
+    try:
+        return [float(x) for x in text.split(",")]
+    except ValueError:
+        raise UserError(f"--lung-shares expects comma-separated numbers, one per lung, got {text!r}") from None
 
 
 def cmd_deform(args) -> int:
     from . import registry, scenarios
-    from .export import PvdSeries
-    from .loading import load_mesh
+    from .export import writers
+    from .loading import load_mesh, volume_note
     from .results import write_table
     from .runner import RunSpec, execute
     from .schedules import Schedule
 
-    mesh = load_mesh(args.mesh)
-    scenario = scenarios.get(args.scenario)
+    mesh = load_mesh(args.mesh, units=args.units)
+    note = volume_note(mesh, args.units)
+    if note:
+        print(f"lungbench: note: {note}", file=sys.stderr)
+    shares = _lung_shares(args.lung_shares)
+    overrides = {} if shares is None else {"lung_shares": shares}
+    scenario = scenarios.get(args.scenario).replace(**overrides)
+    if shares is not None and len(shares) != mesh.n_components:
+        raise UserError(f"--lung-shares gives {len(shares)} shares for a mesh of {mesh.n_components} lung(s); "
+                        "give one per lung")
     schedule_name = args.schedule or scenario.schedule or "ramp"
     sched_params = {k: _number(k, v) for k, v in _parse_params(args.schedule_param).items()}
-    Schedule.from_params(schedule_name, **sched_params)  # validate before any work
+    schedule = Schedule.from_params(schedule_name, **sched_params)  # validate before any work
     params = _parse_params(args.param)
     registry.create(args.method, **params)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    spec = RunSpec(args.mesh, args.method, params, args.scenario, schedule={"name": schedule_name, **sched_params})
     fields = scenario.fields(mesh)
-    series = PvdSeries(out, mesh, {"initial_strain": fields.initial_strain, "compliance": fields.compliance})
+    outputs = writers(args.export, out, mesh, {"initial_strain": fields.initial_strain, "compliance": fields.compliance},
+                      fps=schedule.fps)
+    out.mkdir(parents=True, exist_ok=True)
+    spec = RunSpec(args.mesh, args.method, params, args.scenario, overrides,
+                   {"name": schedule_name, **sched_params}, units=args.units)
+
+    def on_prepared(method):
+        for w in outputs:
+            w.set_fields(method.fields())
 
     def on_frame(k, positions, row):
-        series.add(row["time_s"], positions)
+        for w in outputs:
+            w.add(row["time_s"], positions)
 
-    record = execute(spec, on_frame=on_frame)
-    series.close()
+    record = execute(spec, on_frame=on_frame, on_prepared=on_prepared)
+    for w in outputs:
+        w.close()
     frames = record["frames"]
     columns = ["frame", "time_s", "target_volume_ml", "volume_ml", "volume_error", "status"]
     rows = [{**{c: f.get(c) for c in columns}, **f} for f in frames]
     write_table(out / "metrics.csv", rows if rows else [{c: None for c in columns}])
     s = record["summary"]
     print(f"{s['label']}: {s['status']}{' (' + s['reason'] + ')' if s['reason'] else ''}; "
-          f"{len(frames)} frames to {out}/frames.pvd, metrics in {out}/metrics.csv")
+          f"{len(frames)} frames ({args.export}) to {out}/, metrics in {out}/metrics.csv")
     return 0 if s["status"] == "ok" else 1
 
 
@@ -124,18 +153,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_methods)
 
     s = sub.add_parser("mesh-info", help="check a mesh and print its counts, volume and bounding box")
-    s.add_argument("path", help="a mesh file meshio reads, or phantom:N / phantom-left:N")
+    s.add_argument("path", help="a mesh file meshio reads, or phantom:N / phantom-left:N / phantom-pair:N")
     s.add_argument("--units", default="mm", choices=["mm", "cm", "m"], help="units of the file's coordinates")
     s.set_defaults(func=cmd_mesh_info)
 
     s = sub.add_parser("deform", help="deform a mesh over a schedule; write metrics.csv and frames.pvd")
-    s.add_argument("--mesh", required=True, help="a mesh file, or phantom:N / phantom-left:N")
+    s.add_argument("--mesh", required=True, help="a mesh file, or phantom:N / phantom-left:N / phantom-pair:N")
     s.add_argument("--method", required=True, help="a method name (see `lungbench methods`)")
     s.add_argument("--param", action="append", metavar="KEY=VALUE", help="a method parameter (repeatable)")
     s.add_argument("--scenario", default="upright", help="a scenario of configs/scenarios.toml")
     s.add_argument("--schedule", default=None, help="ramp, sine, lujan, xcat, deep, breath-hold, copd")
     s.add_argument("--schedule-param", action="append", metavar="KEY=VALUE",
                    help="a schedule parameter: tidal_ml, period_s, fps, cycles, steps, ...")
+    s.add_argument("--units", default="mm", choices=["mm", "cm", "m"], help="units of the mesh file's coordinates")
+    s.add_argument("--lung-shares", default=None, metavar="A,B",
+                   help="how the volume change splits between the lungs (default: by rest volume)")
+    s.add_argument("--export", default="pvd", metavar="LIST", help="comma-separated: pvd, xdmf, obj, ply, gif")
     s.add_argument("--out", required=True, help="output folder")
     s.set_defaults(func=cmd_deform)
 

@@ -14,7 +14,7 @@ from .runner import RunSpec, cached_mesh, execute, flatten
 
 
 def _run(spec: RunSpec):
-    mesh = cached_mesh(spec.mesh)
+    mesh = cached_mesh(spec.mesh, spec.units)
     displacements = {}
 
     def keep(k, positions, row):

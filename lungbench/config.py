@@ -42,8 +42,12 @@ def validated(table: dict, defaults: dict, where: str, smoke: bool = False) -> d
     Every key must be one of ``defaults``; a value must have the default's type (ints are
     accepted for floats, and lists for lists).
     """
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: must be a table of keys, got {type(table).__name__}")
     check_keys(table, set(defaults) | {"smoke"}, where)
     smoke_table = table.get("smoke", {})
+    if not isinstance(smoke_table, dict):
+        raise ConfigError(f"{where}: [smoke] must be a table of keys, got {type(smoke_table).__name__} {smoke_table!r}")
     check_keys(smoke_table, defaults, f"{where} [smoke]")
     merged = dict(defaults)
     for source in (table, smoke_table if smoke else {}):

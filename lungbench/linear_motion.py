@@ -29,17 +29,52 @@ def blocked_update(rest: np.ndarray, velocity: np.ndarray, s: float, out: np.nda
 
 
 class LinearMotion:
-    """Rest positions, a velocity field and the cubic volume control that drives them."""
+    """Rest positions, a velocity field and the cubic volume control that drives them.
 
-    def __init__(self, rest: np.ndarray, velocity: np.ndarray, faces: np.ndarray, volume_control: str = "exact"):
+    With ``components`` (a lung label per vertex) of more than one lung, every lung has its own
+    scalar and its own cubic: the frame's volume change is split between the lungs by
+    ``shares`` (default: in proportion to their rest volumes) and each lung meets its own target.
+    """
+
+    def __init__(self, rest: np.ndarray, velocity: np.ndarray, faces: np.ndarray, volume_control: str = "exact",
+                 components: np.ndarray | None = None, shares=()):
         self.rest = np.ascontiguousarray(rest, dtype=np.float64)
         self.velocity = np.ascontiguousarray(velocity, dtype=np.float64)
         self.control = CubicVolumeControl(self.rest, self.velocity, faces, volume_control)
         self._out = np.empty_like(self.rest)
+        self.components = None
+        if components is not None and int(np.max(components)) > 0:
+            self.components = np.asarray(components)
+            lungs = range(int(self.components.max()) + 1)
+            face_lung = self.components[np.asarray(faces)[:, 0]]
+            self.lung_controls = [CubicVolumeControl(self.rest, self.velocity, np.asarray(faces)[face_lung == c],
+                                                     volume_control) for c in lungs]
+            self.shares = tuple(shares)
+
+    @classmethod
+    def for_mesh(cls, mesh, velocity, volume_control: str, scenario=None) -> "LinearMotion":
+        """Per-lung control on a mesh of several lungs, with the scenario's ``lung_shares``."""
+        shares = getattr(scenario, "lung_shares", ()) if scenario is not None else ()
+        return cls(mesh.vertices, velocity, mesh.faces, volume_control, mesh.components, shares)
 
     def frame(self, target_volume: float) -> np.ndarray:
+        if self.components is not None:
+            return self._frame_per_lung(target_volume)
         s = self.control.solve(target_volume)
         if s == 0.0:
             self._out[...] = self.rest  # the rest mesh, exactly
             return self._out
         return blocked_update(self.rest, self.velocity, s, self._out)
+
+    def _frame_per_lung(self, target_volume: float) -> np.ndarray:
+        from .volume_control import lung_targets
+
+        rest_volumes = [c.rest_volume for c in self.lung_controls]
+        targets = lung_targets(target_volume, rest_volumes, self.shares)
+        s = np.array([c.solve(float(t)) for c, t in zip(self.lung_controls, targets)])
+        if np.all(s == 0.0):
+            self._out[...] = self.rest
+            return self._out
+        np.multiply(self.velocity, s[self.components][:, None], out=self._out)
+        self._out += self.rest
+        return self._out

@@ -21,7 +21,7 @@ from .geometry import signed_volume
 from .mesh import Mesh
 from .phantom import lung_phantom
 
-PHANTOM = re.compile(r"^phantom(-left|-right)?(?::(\d+))?$")
+PHANTOM = re.compile(r"^phantom(-left|-right|-pair)?(?::(\d+))?$")
 #: vertices closer than this fraction of the bounding-box diagonal are merged
 MERGE_TOLERANCE = 1e-9
 BYTES_PER_VERTEX = 2000  # rough peak memory of a run, for the too-big check
@@ -32,14 +32,36 @@ def load_mesh(ref: str, units: str = "mm") -> Mesh:
     ref = str(ref)
     match = PHANTOM.match(ref)
     if match:
+        n = int(match.group(2) or 255)
+        check_memory(2 * n if match.group(1) == "-pair" else n)
+        if match.group(1) == "-pair":  # both lungs in one mesh, N vertices each
+            right, left = lung_phantom(n, "right"), lung_phantom(n, "left")
+            return Mesh(np.vstack([right.vertices, left.vertices]), np.vstack([right.faces, left.faces + n]),
+                        name=f"phantom-pair:{n}")
         side = "left" if match.group(1) == "-left" else "right"
-        return lung_phantom(int(match.group(2) or 255), side)
+        return lung_phantom(n, side)
     if ref.startswith("phantom"):
-        raise UserError(f"bad phantom reference {ref!r}; use phantom:N or phantom-left:N, e.g. phantom:255")
+        raise UserError(f"bad phantom reference {ref!r}; use phantom:N, phantom-left:N or phantom-pair:N, "
+                        "e.g. phantom:255")
     return read_mesh_file(ref, units)
 
 
 _UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+#: a lung's plausible volume range, mL (a neonate's lung to beyond a large adult's TLC)
+PLAUSIBLE_LUNG_ML = (50.0, 10_000.0)
+
+
+def volume_note(mesh: Mesh, units: str = "mm") -> str:
+    """A hint when a lung's volume is implausible in the given units ("" when it is fine)."""
+    lo, hi = PLAUSIBLE_LUNG_ML
+    volumes = [mesh.component_submesh(c).volume / 1000.0 for c in range(mesh.n_components)] \
+        if mesh.n_components > 1 else [mesh.volume / 1000.0]
+    for v in volumes:
+        if not lo <= v <= hi:
+            guess = {"mm": "cm or m", "cm": "mm or m", "m": "mm or cm"}[units]
+            return (f"a lung of {v:.3g} mL read in {units} is not a lung's volume ({lo:g} mL to {hi:g} L); "
+                    f"if the file is in {guess}, pass --units accordingly").replace(f"{hi:g} L", f"{hi / 1000:g} L")
+    return ""
 
 
 def read_mesh_file(path: str, units: str = "mm") -> Mesh:
@@ -58,9 +80,17 @@ def read_mesh_file(path: str, units: str = "mm") -> Mesh:
         raise MeshError(f"{path}: cannot read it as a mesh ({exc}); use a format meshio reads (stl, obj, ply, off, vtk, vtu, msh)") from None
     except Exception as exc:  # noqa: BLE001 - meshio raises many kinds for a broken file
         raise MeshError(f"{path}: cannot read it as a mesh ({type(exc).__name__}: {exc})") from None
+    check_memory(len(m.points))
+    points = np.asarray(m.points, dtype=float)
+    if points.ndim != 2 or points.shape[1] not in (2, 3) or len(points) == 0:
+        raise MeshError(f"{path}: holds no vertex coordinates; the mesh is empty")
+    if points.shape[1] == 2:
+        points = np.column_stack([points, np.zeros(len(points))])
     faces = []
     for block in m.cells:
         data = np.asarray(block.data)
+        if data.ndim != 2 or len(data) == 0:
+            continue
         if block.type == "triangle":
             faces.append(data)
         elif block.type in ("quad", "polygon") or block.type.startswith("polygon"):
@@ -69,7 +99,7 @@ def read_mesh_file(path: str, units: str = "mm") -> Mesh:
                 faces.append(data[:, [0, j, j + 1]])
     if not faces:
         raise MeshError(f"{path}: holds no triangles or polygons; lungbench needs a surface mesh")
-    return repair(np.asarray(m.points, dtype=float)[:, :3] * _UNITS[units], np.concatenate(faces), name=p.name)
+    return repair(points * _UNITS[units], np.concatenate(faces), name=p.name)
 
 
 def repair(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> Mesh:

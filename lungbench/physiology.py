@@ -113,6 +113,7 @@ class Scenario:
     band_fraction: float = 0.15  # the most dependent band: this fraction of the vertical extent
     schedule: str | None = None  # a scenario may suggest its own schedule (e.g. emphysema)
     compliance_scale: float = 1.0  # every compliance times this (stiffness sweeps: 10^-k)
+    lung_shares: tuple = ()  # how a volume change splits between lungs; () = by rest volume
 
     def __post_init__(self):
         if self.posture not in GRAVITY:
@@ -126,13 +127,16 @@ class Scenario:
     def gravity(self) -> np.ndarray:
         return GRAVITY[self.posture]
 
-    def replace(self, modifier_factor: float | None = None, compliance_scale: float | None = None) -> "Scenario":
-        """The same scenario with every modifier's factor and/or the global scale replaced."""
+    def replace(self, modifier_factor: float | None = None, compliance_scale: float | None = None,
+                lung_shares=None) -> "Scenario":
+        """The same scenario with every modifier's factor, the global scale and/or the lung
+        shares replaced."""
         mods = self.modifiers
         if modifier_factor is not None:
             mods = tuple(Modifier(**{**m.__dict__, "factor": modifier_factor}) for m in mods)
         scale = self.compliance_scale if compliance_scale is None else compliance_scale
-        return dataclasses.replace(self, modifiers=mods, compliance_scale=scale)
+        shares = self.lung_shares if lung_shares is None else tuple(float(x) for x in lung_shares)
+        return dataclasses.replace(self, modifiers=mods, compliance_scale=scale, lung_shares=shares)
 
     def fields(self, mesh: Mesh) -> "ScenarioFields":
         return compute_fields(mesh, self)

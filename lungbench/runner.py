@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import registry, scenarios
+from . import geometry, registry, scenarios
 from .errors import NumericalFailure, SkipRun, Unstable, UserError
 from .loading import load_mesh
 from .metrics import frame_metrics
@@ -46,14 +46,15 @@ class RunSpec:
     scenario: str = "upright"
     scenario_overrides: dict = field(default_factory=dict)  # modifier_factor, compliance_scale
     schedule: dict = field(default_factory=lambda: {"name": "ramp"})
+    units: str = "mm"  # of a mesh file's coordinates
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
 @lru_cache(maxsize=8)
-def cached_mesh(ref: str):
-    return load_mesh(ref)
+def cached_mesh(ref: str, units: str = "mm"):
+    return load_mesh(ref, units=units)
 
 
 @lru_cache(maxsize=None)
@@ -73,7 +74,7 @@ def code_hash(method_cls) -> str:
 
 
 def run_key(spec: RunSpec, capture_fields: bool = False) -> str:
-    mesh = cached_mesh(spec.mesh)
+    mesh = cached_mesh(spec.mesh, spec.units)
     cls = registry.get(spec.method)
     payload = json.dumps({"spec": spec.to_dict(), "mesh": mesh.content_hash, "fields": capture_fields},
                          sort_keys=True, default=str)
@@ -84,12 +85,14 @@ def build_scenario(spec: RunSpec):
     return scenarios.get(spec.scenario).replace(**spec.scenario_overrides)
 
 
-def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
+def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None, on_prepared=None) -> dict:
     """Run ``spec``; returns ``{"summary": {...}, "frames": [...]}`` (never raises for a
     failure inside the run — it lands in ``status``/``reason``). With ``capture_fields`` the
     method's own per-vertex fields (e.g. ``shot``) come back under ``"fields"`` as lists.
-    ``on_frame(k, positions, row)`` sees every frame (export)."""
-    mesh = cached_mesh(spec.mesh)
+    ``on_frame(k, positions, row)`` sees every frame (export); ``on_prepared(method)`` the
+    prepared method (its own fields, for export). A mesh of several lungs gets per-lung volume
+    targets (the scenario's ``lung_shares``) and per-lung metrics."""
+    mesh = cached_mesh(spec.mesh, spec.units)
     scenario = build_scenario(spec)
     schedule = Schedule.from_params(**spec.schedule)
     targets = schedule.targets(mesh.volume)
@@ -114,6 +117,7 @@ def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
     if skip:
         return {"summary": {**summary, "status": "skipped", "reason": reason}, "frames": frames}
     fields = scenario.fields(mesh)
+    lungs = PerLung(mesh, scenario.lung_shares, targets) if mesh.n_components > 1 else None
     status, reason = "ok", ""
     captured = None
     peak_target = -np.inf
@@ -124,6 +128,8 @@ def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
         method.prepare(mesh, scenario)
         summary["prepare_s"] = time.perf_counter() - t0
         summary.update(method.stats())
+        if on_prepared is not None:
+            on_prepared(method)
         if capture_fields:
             captured = {k: np.asarray(v).tolist() for k, v in method.fields().items()}
         for k, target in enumerate(targets):
@@ -135,6 +141,8 @@ def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
             frame_s.append(time.perf_counter() - t0)
             row = {"frame": k, "time_s": schedule.times()[k], "frame_s": frame_s[-1]}
             row.update(frame_metrics(mesh, fields, positions, float(target), excursion))
+            if lungs is not None and row["status"] == "ok":
+                row.update(lungs.metrics(positions, float(target)))
             frames.append(row)
             if capture_fields and row["status"] == "ok" and target >= peak_target:
                 peak_target = float(target)
@@ -166,6 +174,8 @@ def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
     ok = [f for f in frames if f.get("status") == "ok"]
     if ok:
         summary["max_volume_error"] = max(f["volume_error"] for f in ok)
+        for c in range(mesh.n_components if lungs is not None else 0):
+            summary[f"max_volume_error_lung{c}"] = max(f[f"volume_error_lung{c}"] for f in ok)
         summary["max_flipped_triangles"] = max(f["flipped_triangles"] for f in ok)
         peak = max(ok, key=lambda f: f["target_volume_ml"])
         for key in ("apex_base_ratio", "min_triangle_quality", "smoothness", "max_displacement_mm"):
@@ -174,6 +184,28 @@ def execute(spec: RunSpec, capture_fields: bool = False, on_frame=None) -> dict:
     if captured is not None:
         record["fields"] = captured
     return record
+
+
+class PerLung:
+    """Per-lung targets and volumes for a mesh of several lungs (components)."""
+
+    def __init__(self, mesh, shares, targets):
+        from .volume_control import lung_targets
+
+        self.faces = [mesh.faces[mesh.components[mesh.faces[:, 0]] == c] for c in range(mesh.n_components)]
+        self.rest = np.array([geometry.signed_volume(mesh.vertices, f) for f in self.faces])
+        self.shares = shares
+        self.split = lambda total: lung_targets(total, self.rest, shares)
+        self.excursion = np.abs(np.array([self.split(t) for t in targets]) - self.rest).max(axis=0)
+
+    def metrics(self, positions, total_target: float) -> dict:
+        out = {}
+        for c, (faces, target) in enumerate(zip(self.faces, self.split(total_target))):
+            volume = geometry.signed_volume(positions, faces)
+            out[f"target_volume_ml_lung{c}"] = target / ML
+            out[f"volume_ml_lung{c}"] = volume / ML
+            out[f"volume_error_lung{c}"] = abs(volume - target) / self.excursion[c] if self.excursion[c] > 0 else 0.0
+        return out
 
 
 def run_many(specs, cache_dir=None, progress=None, capture_fields: bool = False) -> list[dict]:

@@ -96,3 +96,20 @@ class CubicVolumeControl:
         s = min(good, key=lambda r: abs(r - self.s))
         polished = self._newton(target_volume, float(s), steps=5)
         return float(s) if polished is None else polished
+
+
+def lung_targets(total_target: float, rest_volumes, shares=()) -> np.ndarray:
+    """Each lung's target volume: the change of the total split by ``shares`` (default: in
+    proportion to the lungs' rest volumes)."""
+    from .errors import UserError
+
+    rest = np.asarray(rest_volumes, dtype=float)
+    if len(shares) == 0:
+        weights = rest / rest.sum()
+    else:
+        weights = np.asarray(shares, dtype=float)
+        if weights.shape != rest.shape or not np.all(np.isfinite(weights)) or np.any(weights < 0) or weights.sum() <= 0:
+            raise UserError(f"lung_shares {list(shares)} must be {len(rest)} non-negative numbers (one per lung) "
+                            "with a positive sum")
+        weights = weights / weights.sum()
+    return rest + weights * (float(total_target) - rest.sum())

@@ -79,7 +79,7 @@ class Fem(Method):
         self.solve_s = time.perf_counter() - t0
         self.young = young
         surface = self.solution.displacement[: mesh.n_vertices]
-        self.motion = LinearMotion(mesh.vertices, surface, mesh.faces, p["volume_control"])
+        self.motion = LinearMotion.for_mesh(mesh, surface, p["volume_control"], scenario)
 
     def frame(self, target_volume):
         return self.motion.frame(target_volume)

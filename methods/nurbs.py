@@ -144,7 +144,7 @@ class Nurbs(Method):
             patch.motion = self._control_motion(mesh, scenario, patch, label, points)
             velocity[idx] = evaluate(patch.basis, patch.motion)
             self.patches.append(patch)
-        self.motion = LinearMotion(mesh.vertices, velocity, mesh.faces, p["volume_control"])
+        self.motion = LinearMotion.for_mesh(mesh, velocity, p["volume_control"], scenario)
         self.n_vertices = mesh.n_vertices
 
     def _control_motion(self, mesh, scenario, patch, label, points) -> np.ndarray:

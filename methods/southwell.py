@@ -121,9 +121,9 @@ class Southwell(Method):
             self.direction = southwell_warp.paper_directions(mesh.adjacency, self.shot, dirs.radial(mesh), p["device"])
         else:
             self.direction = dirs.directions(p["direction"], mesh, self.shot)
-        self.motion = LinearMotion(mesh.vertices, self.shot[:, None] * self.direction, mesh.faces, p["volume_control"])
+        self.motion = LinearMotion.for_mesh(mesh, self.shot[:, None] * self.direction, p["volume_control"], scenario)
         self.device_motion = None
-        if self._on_device:
+        if self._on_device and self.motion.components is None:  # several lungs: per-lung s, on the host
             from lungbench.kernels import southwell_warp
 
             self.device_motion = southwell_warp.DeviceMotion(self.motion.rest, self.motion.velocity, p["device"])
