@@ -44,7 +44,7 @@ def run(cfg: dict, out: Path, progress=None) -> None:
     for mesh in cfg["meshes"]:
         ref = cfg["reference"]
         reference = RunSpec(mesh, ref["method"], dict(ref.get("params", {})), cfg["scenario"], {}, dict(cfg["schedule"]))
-        s, f, peaks = against_reference(_specs(cfg, mesh), reference, progress)
+        s, f, peaks, mids = against_reference(_specs(cfg, mesh), reference, progress)
         summaries += s
         frames += f
         if mesh == cfg["meshes"][-1]:
@@ -52,11 +52,15 @@ def run(cfg: dict, out: Path, progress=None) -> None:
             ref_u = peaks[labels[0]] if labels else None  # the reference runs first
             for label in labels[1:]:
                 pictures[label] = np.linalg.norm(peaks[label] - ref_u, axis=1)
+            strip = {label: (mids[label], peaks[label]) for label in labels}
     write_table(out / "summary.csv", [{c: s.get(c) for c in COLUMNS} for s in summaries])
     write_table(out / "frames.csv", frames)
     mesh = cached_mesh(cfg["meshes"][-1])
     np.savez_compressed(out / "difference_maps.npz", vertices=mesh.vertices, faces=mesh.faces,
                         labels=np.array(list(pictures)), values=np.array(list(pictures.values())))
+    np.savez_compressed(out / "breathing_strip.npz", vertices=mesh.vertices, faces=mesh.faces,
+                        labels=np.array(list(strip)), mid=np.array([m for m, _ in strip.values()]),
+                        peak=np.array([p for _, p in strip.values()]))
 
 
 def report(folder: Path, figures: Path) -> str:
@@ -75,6 +79,8 @@ def report(folder: Path, figures: Path) -> str:
         ax.set_title(label, fontsize=7)
     fig.suptitle(f"|u − u_fem| at peak inhalation (mm, one scale 0–{top:.2g})")
     save(fig, figures / "accuracy_maps.png")
+    if (folder / "breathing_strip.npz").exists():
+        _breathing_strip(folder, figures)
     fem = summary[summary.short_label.str.startswith("fem")]
     lines = [
         summary.to_markdown(index=False, floatfmt=".3g"),
@@ -85,6 +91,8 @@ def report(folder: Path, figures: Path) -> str:
         "",
         "![difference maps](figures/accuracy_maps.png)",
         "",
+        "![breathing strip](figures/breathing_strip.png)",
+        "",
     ]
     if len(fem):
         lines.append(f"FEM reference: {int(len(fem))} meshes; apex/base ratio at peak "
@@ -94,3 +102,25 @@ def report(folder: Path, figures: Path) -> str:
         b = best.iloc[0]
         lines.append(f"Closest to FEM: `{b.short_label}` on {b['mesh']} (mean fem_nrmse {b.mean_fem_nrmse:.2f}).")
     return "\n".join(lines)
+
+def _breathing_strip(folder: Path, figures: Path) -> None:
+    """Rest, mid and peak inhalation for every method, one colour scale."""
+    import matplotlib.pyplot as plt
+
+    from lungbench.plotting import draw_surface, save
+
+    strip = np.load(folder / "breathing_strip.npz")
+    top = float(np.linalg.norm(strip["peak"], axis=2).max())
+    rows = len(strip["labels"])
+    fig = plt.figure(figsize=(7.5, 2.4 * rows))
+    V, F = strip["vertices"], strip["faces"]
+    every = [V + u for u in np.concatenate([strip["mid"], strip["peak"]])]
+    limits = (np.min([x.min(axis=0) for x in every], axis=0), np.max([x.max(axis=0) for x in every], axis=0))
+    for r, label in enumerate(strip["labels"]):
+        for c, (title, u) in enumerate([("rest", np.zeros_like(V)), ("mid inhalation", strip["mid"][r]),
+                                         ("peak inhalation", strip["peak"][r])]):
+            ax = fig.add_subplot(rows, 3, 3 * r + c + 1, projection="3d")
+            draw_surface(ax, V + u, F, np.linalg.norm(u, axis=1), 0.0, top, cmap="YlOrRd", limits=limits)
+            ax.set_title(f"{label}: {title}" if c == 0 else title, fontsize=7)
+    fig.suptitle(f"Breathing strip, every method on the same scenario (|u|, one scale 0–{top:.1f} mm)")
+    save(fig, figures / "breathing_strip.png")

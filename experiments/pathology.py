@@ -39,7 +39,7 @@ def run(cfg: dict, out: Path, progress=None) -> None:
         specs = [RunSpec(cfg["mesh"], e["method"], dict(e.get("params", {})), scenario, {}, dict(cfg["schedule"]))
                  for e in cfg["methods"]]
         reference = RunSpec(cfg["mesh"], ref["method"], dict(ref.get("params", {})), scenario, {}, dict(cfg["schedule"]))
-        summaries, _, peaks = against_reference(specs, reference, progress)
+        summaries, _, peaks, _ = against_reference(specs, reference, progress)
         rows += [{"scenario": scenario, **{c: s.get(c) for c in COLUMNS}} for s in summaries]
         for label, u in peaks.items():
             grid[f"{scenario}|{label}"] = np.linalg.norm(u, axis=1)

@@ -24,12 +24,13 @@ def _run(spec: RunSpec):
     return record, displacements
 
 
-def against_reference(specs: list[RunSpec], reference: RunSpec, progress=None) -> tuple[list[dict], list[dict], dict]:
-    """``(summaries, frame rows, peak displacements by label)`` for ``specs`` and the reference."""
+def against_reference(specs: list[RunSpec], reference: RunSpec, progress=None):
+    """``(summaries, frame rows, peak displacements, mid-inhalation displacements)`` for the
+    reference and ``specs``; the displacements by short label."""
     ref_record, ref_u = _run(reference)
     if progress is not None:
         progress.update(1)
-    records, peaks = [], {}
+    records, peaks, mids = [], {}, {}
     for spec in [reference] + specs:
         record, u = (ref_record, ref_u) if spec is reference else _run(spec)
         if spec is not reference and progress is not None:
@@ -47,6 +48,10 @@ def against_reference(specs: list[RunSpec], reference: RunSpec, progress=None) -
             moving = [f["fem_nrmse"] for f in ok if f["target_volume_ml"] > ok[0]["target_volume_ml"] + 1e-9]
             s["mean_fem_nrmse"] = float(np.mean(moving)) if moving else 0.0
             peaks[s["short_label"]] = u[peak["frame"]]
+            rest_ml = ok[0]["target_volume_ml"]
+            rising = [f for f in ok if f["frame"] <= peak["frame"]]
+            mid = min(rising, key=lambda f: abs(f["target_volume_ml"] - 0.5 * (rest_ml + peak["target_volume_ml"])))
+            mids[s["short_label"]] = u[mid["frame"]]
         records.append(record)
     summaries, rows = flatten(records)
-    return summaries, rows, peaks
+    return summaries, rows, peaks, mids

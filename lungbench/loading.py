@@ -114,7 +114,8 @@ def repair(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> Mesh:
         raise MeshError(f"{name}: face indices out of range 0..{len(V) - 1}")
     V, F = _merge_close_vertices(V, F)
     F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])]
-    area2 = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):  # huge coordinates: checked below
+        area2 = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
     scale = np.ptp(V, axis=0).max() if len(V) else 0.0
     F = F[area2 > (1e-14 * scale) ** 2]
     _, first = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
@@ -137,7 +138,10 @@ def repair(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> Mesh:
     F = mesh.faces.copy()
     for label in range(mesh.n_components):
         in_component = mesh.components[F[:, 0]] == label
-        vol = signed_volume(V, F[in_component])
+        with np.errstate(over="ignore", invalid="ignore"):
+            vol = signed_volume(V, F[in_component])
+        if not np.isfinite(vol):
+            raise MeshError(f"{name}: coordinates so large that the volume overflows; rescale the mesh (--units)")
         if vol == 0 or abs(vol) < 1e-12 * scale**3:
             raise MeshError(f"{name}: component {label} encloses zero volume; it is flat or self-cancelling")
         if vol < 0:
