@@ -91,7 +91,7 @@ def report(folder: Path, figures: Path) -> str:
         "",
         "![difference maps](figures/accuracy_maps.png)",
         "",
-        "![breathing strip](figures/breathing_strip.png)",
+        "![breathing strip](figures/breathing_strip.png)" if (folder / "breathing_strip.npz").exists() else "",
         "",
     ]
     if len(fem):
@@ -102,6 +102,7 @@ def report(folder: Path, figures: Path) -> str:
         b = best.iloc[0]
         lines.append(f"Closest to FEM: `{b.short_label}` on {b['mesh']} (mean fem_nrmse {b.mean_fem_nrmse:.2f}).")
     return "\n".join(lines)
+
 
 def _breathing_strip(folder: Path, figures: Path) -> None:
     """Rest, mid and peak inhalation for every method, one colour scale."""

@@ -7,8 +7,11 @@ Poisson ratio ``poisson``, loaded by a uniform outward traction on the pleural s
 transpulmonary pressure), with rigid motion removed by fixing the hilum (``constraint = hilum``)
 or by minimal constraints (``constraint = minimal``: no support reactions at all). The problem
 is linear, so one solve gives the displacement per unit pressure; a frame scales it with the
-shared exact cubic volume control. Meshes above ``max_vertices`` are skipped with the reason
-(interpolating from a coarser tet mesh of the same shape is not implemented yet).
+shared exact cubic volume control. A surface of more than ``max_tet_vertices`` vertices is
+solved on a coarser tet mesh of the same shape — the surface decimated by quadric error
+(``fast-simplification``) to that many vertices — and the field is interpolated onto the
+surface (barycentric on the nearest coarse triangle). Meshes above ``max_vertices`` are skipped
+with the reason.
 """
 from __future__ import annotations
 
@@ -19,7 +22,8 @@ from scipy.spatial import cKDTree
 
 from lungbench.anatomy import hilum_vertices
 from lungbench.elasticity import solve_traction, tet_mesh
-from lungbench.errors import UserError
+from lungbench.errors import MeshError, UserError
+from lungbench.geometry import surface_interpolation
 from lungbench.linear_motion import LinearMotion
 from lungbench.method import Method
 from lungbench.physiology import point_compliance
@@ -38,7 +42,8 @@ class Fem(Method):
         "poisson": [0.4, 0.3, 0.45],
         "young_kpa": [3.0],
         "constraint": ["hilum", "minimal"],
-        "max_vertices": [70000],
+        "max_vertices": [3_000_000],
+        "max_tet_vertices": [20000],
         "volume_control": list(VOLUME_CONTROLS),
     }
 
@@ -62,7 +67,9 @@ class Fem(Method):
     def prepare(self, mesh, scenario):
         p = self.params
         t0 = time.perf_counter()
-        self.tet = tet_mesh(mesh.vertices, mesh.faces)
+        solid = mesh if mesh.n_vertices <= p["max_tet_vertices"] else coarser(mesh, p["max_tet_vertices"])
+        self.coarse = solid is not mesh
+        self.tet = tet_mesh(solid.vertices, solid.faces)
         self.mesh_s = time.perf_counter() - t0
         nodes = self.tet.nodes
         # each node belongs to the lung of its nearest surface vertex
@@ -73,12 +80,15 @@ class Fem(Method):
             S[label == c] = point_compliance(mesh, scenario, nodes[label == c], c)
         S_tet = S[self.tet.tets].mean(axis=1)
         young = p["young_kpa"] * 1e-3 * S_tet.mean() / S_tet  # MPa
-        fixed = np.flatnonzero(hilum_vertices(mesh)) if p["constraint"] == "hilum" else None
+        fixed = np.flatnonzero(hilum_vertices(solid)) if p["constraint"] == "hilum" else None
         t0 = time.perf_counter()
         self.solution = solve_traction(self.tet, young, p["poisson"], UNIT_PRESSURE, fixed, order=p["order"])
         self.solve_s = time.perf_counter() - t0
         self.young = young
-        surface = self.solution.displacement[: mesh.n_vertices]
+        surface = self.solution.displacement[: solid.n_vertices]
+        if self.coarse:  # interpolate the coarse surface's field onto the input vertices
+            face, bary = surface_interpolation(solid.vertices, solid.faces, mesh.vertices)
+            surface = np.einsum("ik,ikj->ij", bary, surface[solid.faces[face]])
         self.motion = LinearMotion.for_mesh(mesh, surface, p["volume_control"], scenario)
 
     def frame(self, target_volume):
@@ -86,7 +96,7 @@ class Fem(Method):
 
     def stats(self):
         sol = self.solution
-        return {"n_tets": int(len(self.tet.tets)), "n_dofs": sol.n_dofs, "min_dihedral_deg": self.tet.min_dihedral_deg,
+        return {"n_tets": int(len(self.tet.tets)), "coarse_tet_mesh": self.coarse, "n_dofs": sol.n_dofs, "min_dihedral_deg": self.tet.min_dihedral_deg,
                 "linear_solver": sol.solver, "solver_iterations": sol.iterations, "tet_mesh_s": self.mesh_s,
                 "solve_s": self.solve_s, "volume_per_unit_pressure_ml": self.motion.control.rate / 1000.0}
 
@@ -98,3 +108,17 @@ class Fem(Method):
 
         m = self.motion
         return precombined_update, (m.rest, m.velocity, 0.5), len(m.rest)
+
+
+def coarser(mesh, n_vertices: int):
+    """The same shape with about ``n_vertices`` vertices (quadric-error decimation)."""
+    import fast_simplification
+
+    from lungbench.loading import repair
+
+    V, F = fast_simplification.simplify(mesh.vertices.astype(np.float64), mesh.faces.astype(np.int32),
+                                        target_reduction=1.0 - n_vertices / mesh.n_vertices)
+    try:
+        return repair(np.asarray(V, dtype=float), np.asarray(F), name=f"{mesh.name} (coarse)")
+    except MeshError as exc:
+        raise MeshError(f"fem: the decimated surface is not usable ({exc}); raise max_tet_vertices") from None

@@ -96,3 +96,29 @@ def test_out_of_range_parameters_are_refused(bad):
 
     with pytest.raises(UserError, match="fem"):
         registry.create("fem", **bad)
+
+
+def test_a_coarser_tet_mesh_interpolated_onto_the_surface_agrees(phantom):
+    mesh = phantom("phantom:4000")
+    scenario = scenarios.get("upright")
+    full, coarse = registry.create("fem"), registry.create("fem", max_tet_vertices=1000)
+    full.prepare(mesh, scenario)
+    coarse.prepare(mesh, scenario)
+    assert coarse.stats()["coarse_tet_mesh"] and not full.stats()["coarse_tet_mesh"]
+    target = mesh.volume * 1.1
+    u_full = full.frame(target).copy() - mesh.vertices
+    u_coarse = coarse.frame(target).copy() - mesh.vertices
+    assert np.linalg.norm(u_coarse - u_full) / np.linalg.norm(u_full) < 0.08
+
+
+def test_surface_interpolation_reproduces_linear_fields():
+    from lungbench.geometry import surface_interpolation
+    from lungbench.loading import load_mesh
+
+    coarse, fine = load_mesh("phantom:500"), load_mesh("phantom:3000")
+    face, bary = surface_interpolation(coarse.vertices, coarse.faces, coarse.vertices[:50] * 0.999 + 0.001 * coarse.centroid)
+    field = coarse.vertices @ np.array([[1.0, 0.5, -2.0]]).T  # linear: interpolated exactly on each triangle
+    got = np.einsum("ik,ik->i", bary, field[coarse.faces[face], 0])
+    np.testing.assert_allclose(got, field[:50, 0], atol=0.05 * np.abs(field).max())
+    face, bary = surface_interpolation(coarse.vertices, coarse.faces, fine.vertices)
+    assert np.allclose(bary.sum(axis=1), 1.0) and (bary >= 0).all()
