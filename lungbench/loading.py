@@ -104,6 +104,11 @@ def read_mesh_file(path: str, units: str = "mm") -> Mesh:
 
 def repair(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> Mesh:
     """Merge, clean, check and orient a triangle soup into a :class:`Mesh` (or MeshError)."""
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd coordinates end in a MeshError, quietly
+        return _repair(V, F, name)
+
+
+def _repair(V: np.ndarray, F: np.ndarray, name: str) -> Mesh:
     if len(V) == 0 or len(F) == 0:
         raise MeshError(f"{name}: the mesh is empty ({len(V)} vertices, {len(F)} faces)")
     if not np.all(np.isfinite(V)):

@@ -222,7 +222,8 @@ def triangle_soups(draw):
             elif damage == "nan":
                 V[rng.integers(len(V))] = np.nan
             elif damage == "huge":
-                V = V * 1e200
+                with np.errstate(over="ignore"):
+                    V = V * 1e200
             elif damage == "tiny":
                 V = V * 1e-200
             elif damage == "duplicate":
