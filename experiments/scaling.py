@@ -106,8 +106,9 @@ def _solve_rows(cfg, progress) -> list[dict]:
 
     mesh = load_mesh(f"phantom:{cfg['solve_vertices']}")
     strain = scenarios.get("upright").fields(mesh).compliance
-    rhos = list(cfg["solve_rhos"]) + [shooting.physical_rho(mesh.mean_edge_length, 40.0)]
-    rows, predicted = [], {}
+    physical = shooting.physical_rho(mesh.mean_edge_length, 40.0)
+    rhos = sorted(list(cfg["solve_rhos"]) + [shooting.physical_rho(mesh.mean_edge_length, 40.0)])
+    rows, predicted, last = [], {}, {}
     southwell_warp.warm_up(cfg["device"])
     for rho in rhos:
         E = shooting.transfer_matrix(mesh.adjacency, strain, rho)
@@ -115,7 +116,10 @@ def _solve_rows(cfg, progress) -> list[dict]:
         for where, solver in [(gpu, "jacobi"), (gpu, "parallel"), (gpu, "cg"), ("host", "cg")]:
             key = (where, solver)
             row = {"n_vertices": mesh.n_vertices, "rho": rho, "one_minus_rho": 1 - rho, "device": where, "solver": solver,
-                   "physical_rho": rho == rhos[-1]}
+                   "physical_rho": rho == physical}
+            if key in last:  # iterations grow like 1/(1-ρ) (jacobi, parallel) or 1/√(1-ρ) (cg)
+                seconds, gap = last[key]
+                predicted[key] = seconds * (gap / (1.0 - rho)) ** (0.5 if solver == "cg" else 1.0)
             if predicted.get(key, 0.0) > cfg["solve_max_seconds"] or (
                     where == "host" and mesh.n_vertices > cfg["host_solve_max_vertices"]):
                 rows.append({**row, "status": "skipped",
@@ -128,9 +132,7 @@ def _solve_rows(cfg, progress) -> list[dict]:
                     r = southwell_warp.solve(solver, mesh.adjacency, strain, rho, "normalized", cfg["solve_tol"], where)
                 rows.append({**row, "status": "ok", "iterations": r.iterations, "work": r.work, "seconds": r.seconds,
                              "residual": r.residual})
-                # iteration counts grow like 1/(1-ρ) (jacobi, parallel) or 1/√(1-ρ) (cg) — extrapolate
-                power = 0.5 if solver == "cg" else 1.0
-                predicted[key] = r.seconds * 10 ** power
+                last[key] = (r.seconds, 1.0 - rho)
             except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
                 rows.append({**row, "status": "failed", "reason": f"{type(exc).__name__}: {exc}"})
         if progress is not None:
