@@ -10,6 +10,7 @@ non-manifold, non-orientable, zero volume).
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -75,7 +76,9 @@ def read_mesh_file(path: str, units: str = "mm") -> Mesh:
     if p.is_dir():
         raise MeshError(f"{path}: is a directory; give a mesh file")
     try:
-        m = meshio.read(p)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # meshio's STL size probe overflows on odd files
+            m = meshio.read(p)
     except meshio.ReadError as exc:
         raise MeshError(f"{path}: cannot read it as a mesh ({exc}); use a format meshio reads (stl, obj, ply, off, vtk, vtu, msh)") from None
     except Exception as exc:  # noqa: BLE001 - meshio raises many kinds for a broken file

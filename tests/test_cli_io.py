@@ -254,7 +254,8 @@ def test_fuzzed_mesh_files_never_crash_the_cli(tmp_path, capsys, soup, fmt):
     V, F = soup
     path = tmp_path / f"fuzz.{fmt}"
     try:
-        meshio.write(path, meshio.Mesh(V, [("triangle", F)] if len(F) else []))
+        with np.errstate(all="ignore"):  # meshio's STL writer divides by zero-length normals
+            meshio.write(path, meshio.Mesh(V, [("triangle", F)] if len(F) else []))
     except Exception:  # noqa: BLE001 - meshio itself cannot write some soups; nothing to read then
         return
     capsys.readouterr()  # meshio's own warnings while writing the file
