@@ -36,6 +36,9 @@ def cmd_methods(args) -> int:
 
     for name, cls in registry.available().items():
         print(f"{name:<14} {cls.description}")
+        if args.verbose_params:
+            for key, values in cls.parameters.items():
+                print(f"{'':<14}   {key} = {values[0]!r}  (grid: {', '.join(map(str, values))})")
     return 0
 
 
@@ -150,6 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     s = sub.add_parser("methods", help="list the registered methods")
+    s.add_argument("--params", dest="verbose_params", action="store_true",
+                   help="also list each method's parameters, default first")
     s.set_defaults(func=cmd_methods)
 
     s = sub.add_parser("mesh-info", help="check a mesh and print its counts, volume and bounding box")
@@ -196,6 +201,11 @@ def main(argv=None) -> int:
             raise
         print(f"lungbench: error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
+    except BrokenPipeError:  # output piped into `head` and the like: not an error
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print("lungbench: interrupted; finished runs are saved and a re-run resumes from them", file=sys.stderr)
         return 130
