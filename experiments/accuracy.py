@@ -24,6 +24,7 @@ DEFAULTS = {
 COLUMNS = ["mesh", "short_label", "status", "mean_fem_nrmse", "peak_fem_nrmse", "peak_fem_angle_deg", "max_volume_error",
            "peak_apex_base_ratio", "max_flipped_triangles", "peak_min_triangle_quality", "peak_smoothness", "prepare_s",
            "frame_median_s"]
+TET_COLUMNS = ["mesh", "n_tets", "min_dihedral_deg", "linear_solver", "solver_iterations", "tet_mesh_s", "solve_s"]
 
 
 def _specs(cfg, mesh):
@@ -54,6 +55,7 @@ def run(cfg: dict, out: Path, progress=None) -> None:
                 pictures[label] = np.linalg.norm(peaks[label] - ref_u, axis=1)
             strip = {label: (mids[label], peaks[label]) for label in labels}
     write_table(out / "summary.csv", [{c: s.get(c) for c in COLUMNS} for s in summaries])
+    write_table(out / "fem_meshes.csv", [{c: s.get(c) for c in TET_COLUMNS} for s in summaries if s["method"] == "fem"])
     write_table(out / "frames.csv", frames)
     mesh = cached_mesh(cfg["meshes"][-1])
     np.savez_compressed(out / "difference_maps.npz", vertices=mesh.vertices, faces=mesh.faces,
@@ -97,6 +99,10 @@ def report(folder: Path, figures: Path) -> str:
     if len(fem):
         lines.append(f"FEM reference: {int(len(fem))} meshes; apex/base ratio at peak "
                      f"{', '.join(f'{v:.2f}' for v in fem.peak_apex_base_ratio)} (upright: the base moves more).")
+    if (folder / "fem_meshes.csv").exists():
+        lines += ["", "The reference's tetrahedral meshes (TetGen, surface vertices kept; quality bound q1.5/12°, the "
+                  "smallest dihedral angle is set by the input surface's own triangles):", "",
+                  read_table(folder / "fem_meshes.csv").to_markdown(index=False, floatfmt=".3g"), ""]
     best = summary[~summary.short_label.str.startswith("fem")].sort_values("mean_fem_nrmse")
     if len(best):
         b = best.iloc[0]

@@ -98,11 +98,20 @@ def tensor_design(directions, params: np.ndarray) -> sp.csr_matrix:
     return B
 
 
+def _product(B: sp.csr_matrix, columns: np.ndarray) -> np.ndarray:
+    """``B @ columns``, one contiguous column at a time (SciPy's single-vector CSR product is
+    about 1.3× faster than its multi-vector one for three columns)."""
+    out = np.empty((B.shape[0], columns.shape[1]))
+    for k in range(columns.shape[1]):
+        out[:, k] = B @ np.ascontiguousarray(columns[:, k])
+    return out
+
+
 def evaluate(B: sp.csr_matrix, control: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """Points ``B·(wP) / B·w`` (``weights`` None: ``B·P``)."""
     if weights is None:
-        return B @ control
-    return (B @ (control * weights[:, None])) / (B @ weights)[:, None]
+        return _product(B, control)
+    return _product(B, control * weights[:, None]) / (B @ weights)[:, None]
 
 
 def evaluate_gathered(indices, values, control, weights=None):
