@@ -6,7 +6,8 @@ Model (:mod:`lungbench.springs`; units mm, s, tonne, N, MPa):
 * **masses** lumped from the vertex areas, the lung's mass (``LUNG_DENSITY`` × rest volume)
   spread over its surface;
 * **springs** on the mesh edges, plus ``bending`` × as stiff springs across every edge (between
-  the two opposite vertices), plus ``recoil`` × as stiff springs from every vertex to its lung's
+  the two opposite vertices; default 1: with 0.1 the compliant base wrinkles — 71 flipped
+  triangles over a tidal breath of the 1000-vertex phantom, none with 1), plus ``recoil`` × as stiff springs from every vertex to its lung's
   volume centroid (a fixed interior node: the parenchyma's elastic recoil, without which the
   surface network alone resists normal motion only through its curvature and the calibrated
   breathing is a few floppy regions ballooning); rest lengths from the rest mesh;
@@ -74,7 +75,7 @@ class MassSpringMethod(Method):
         "dt_mode": ["stable", "fixed"],
         "dt": [1e-3],
         "substeps": [0],
-        "bending": [0.1],
+        "bending": [1.0, 0.1, 0.0],
         "recoil": [1.0],
         "anchor": ["hilum", "tethers"],
         "frame_s": [0.1],
