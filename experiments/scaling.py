@@ -59,6 +59,9 @@ def steps(cfg: dict, gpu: bool = False) -> int:
 def _run_ladder(cfg, runs, progress) -> list[dict]:
     rows = []
     for entry in runs:
+        # one discarded run at the smallest size first: JIT compiles and first-touch costs stay out of the rows
+        execute(RunSpec(f"phantom:{min(cfg['sizes'])}", entry["method"], dict(entry["params"]), "upright", {},
+                        dict(cfg["schedule"])))
         for n in cfg["sizes"]:
             spec = RunSpec(f"phantom:{n}", entry["method"], dict(entry["params"]), "upright", {}, dict(cfg["schedule"]))
             if n > entry["max_vertices"]:
@@ -89,7 +92,7 @@ def _kernel_rows(cfg, progress) -> list[dict]:
     rows = []
     for n in cfg["sizes"]:
         mesh = load_mesh(f"phantom:{n}")
-        method = registry.create("southwell", solver="cg")
+        method = registry.create("southwell", solver="jacobi", backend="warp", device=cfg["device"])
         method.prepare(mesh, scenarios.get("upright"))
         rows.append(time_update(mesh.vertices, method.shot, method.direction, cfg["device"],
                                 frames=cfg["kernel_frames"], repeats=cfg["kernel_repeats"]))
@@ -98,8 +101,9 @@ def _kernel_rows(cfg, progress) -> list[dict]:
     return rows
 
 
-def _solve_rows(cfg, progress) -> list[dict]:
-    """The shot solve at ``solve_vertices`` for each ρ, GPU solvers and host CG side by side."""
+def _solve_rows(cfg, progress, out: Path) -> list[dict]:
+    """The shot solve at ``solve_vertices`` for each ρ, GPU solvers and host CG side by side;
+    ``out`` is rewritten after each ρ, so an interrupted study keeps what it measured."""
     from lungbench import scenarios, shooting
     from lungbench.kernels import southwell_warp
     from lungbench.loading import load_mesh
@@ -135,6 +139,7 @@ def _solve_rows(cfg, progress) -> list[dict]:
                 last[key] = (r.seconds, 1.0 - rho)
             except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
                 rows.append({**row, "status": "failed", "reason": f"{type(exc).__name__}: {exc}"})
+        write_table(out, rows)
         if progress is not None:
             progress.update(1)
     return rows
@@ -149,9 +154,10 @@ def run(cfg: dict, out: Path, progress=None, gpu: bool = False) -> None:
     if not gpu:
         write_table(out / "ladder.csv", _run_ladder(cfg, _entries(cfg, "runs"), progress))
         return
-    write_table(out / "ladder.csv", _run_ladder(cfg, _entries(cfg, "gpu_runs"), progress))
+    # the device studies first: they are short, and the headline numbers
     write_table(out / "kernel.csv", _kernel_rows(cfg, progress))
-    write_table(out / "solve.csv", _solve_rows(cfg, progress))
+    _solve_rows(cfg, progress, out / "solve.csv")
+    write_table(out / "ladder.csv", _run_ladder(cfg, _entries(cfg, "gpu_runs"), progress))
 
 
 def fitted_slopes(rows, x="n_vertices", ys=("prepare_s", "frame_median_s"), min_n: int = 4_000) -> list[dict]:
@@ -231,9 +237,11 @@ def report_gpu(folder: Path, figures: Path, card: str) -> str:
     kernel = read_table(folder / "kernel.csv")
     solve = read_table(folder / "solve.csv")
     k = kernel.copy()
-    for col in ("precombined_s", "copy_same_bytes_s", "paper_form_s", "paper_copy_same_bytes_s", "interactive_frame_s"):
+    for col in ("precombined_s", "memcpy_same_bytes_s", "copy_kernel_same_bytes_s", "paper_form_s",
+                "paper_copy_same_bytes_s", "interactive_frame_s"):
         k[col[:-2] + "_us"] = k[col] * 1e6
-    kt = k[["n_vertices", "bytes_per_frame", "precombined_us", "copy_same_bytes_us", "ratio_to_copy",
+    kt = k[["n_vertices", "bytes_per_frame", "precombined_us", "memcpy_same_bytes_us", "copy_kernel_same_bytes_us",
+            "ratio_to_copy",
             "effective_tb_per_s", "paper_form_us", "paper_copy_same_bytes_us", "paper_ratio_to_copy",
             "interactive_frame_us"]]
     big = k.iloc[-1]
@@ -250,9 +258,11 @@ def report_gpu(folder: Path, figures: Path, card: str) -> str:
         "",
         f"`precombined`: `x = x⁰ + s·w` over the flat float32 coordinate stream as 16-byte vectors "
         f"(36 bytes a vertex), a graph of {int(big.frames_per_graph)} frames timed with CUDA events. "
-        "`copy_same_bytes`: `wp.copy` graphs reading and writing as many bytes, in the same run. "
+        "`memcpy_same_bytes`: `wp.copy` (device-to-device memcpy) graphs reading and writing as many bytes, "
+        "and `copy_kernel_same_bytes`: a Warp kernel copying 16-byte vectors, the same bytes, in the same run; "
+        "`ratio_to_copy` is against the faster of the two. "
         "`paper_form`: `x⁰ + (shot·s)·n` with vec3 loads (40 bytes a vertex) against its own same-bytes "
-        "copy. `interactive_frame`: one frame launched from Python (a recorded launch, s as an "
+        "memcpy. `interactive_frame`: one frame launched from Python (a recorded launch, s as an "
         "argument) and synchronized — the launch cost that dominates small meshes.",
         "",
         f"At {int(big.n_vertices):,} vertices the update takes {big.precombined_us:.1f} µs, "

@@ -46,6 +46,25 @@ def gpu_name() -> str:
     return ""
 
 
+#: import names where they differ from the distribution names
+MODULES = {"warp-lang": "warp", "scikit-fem": "skfem"}
+
+
+def _version(pkg: str) -> str:
+    """The installed version of ``pkg``; from the module's ``__version__`` when the package sits on
+    the path without its metadata (the offline GPU machine), else ""."""
+    try:
+        return version(pkg)
+    except PackageNotFoundError:
+        pass
+    try:
+        import importlib
+
+        return str(getattr(importlib.import_module(MODULES.get(pkg, pkg)), "__version__", ""))
+    except Exception:  # noqa: BLE001 - an absent or broken package has no version
+        return ""
+
+
 @functools.lru_cache(maxsize=None)
 def metadata() -> dict:
     import os
@@ -58,8 +77,5 @@ def metadata() -> dict:
         "cpu_count": os.cpu_count() or 0,
     }
     for pkg in PACKAGES:
-        try:
-            info[pkg] = version(pkg)
-        except PackageNotFoundError:
-            info[pkg] = ""
+        info[pkg] = _version(pkg)
     return info

@@ -9,7 +9,8 @@ from lungbench.kernels import southwell_warp as sw
 from lungbench.kernels.warp_runtime import warp
 
 wp = warp()
-DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+# cpu needs Warp's CPU compiler (the trimmed GPU-machine install has none); CI always has it
+DEVICES = (["cpu"] if wp.is_cpu_available() else []) + (["cuda:0"] if wp.is_cuda_available() else [])
 F32 = 1e-6  # relative tolerance of float32 results
 
 

@@ -2,8 +2,9 @@
 
 A loop of ``frames`` updates (each with its own s, read from a device array) is captured once as
 a CUDA graph and replayed; CUDA events around the replay give the time per frame without the
-Python launch cost. The copy baseline is a graph of as many ``wp.copy`` calls, each reading and
-writing as many bytes as one update. On the ``cpu`` device the same loops run without graphs,
+Python launch cost. Two copy baselines move as many bytes as one update: ``wp.copy`` (a
+device-to-device memcpy) and a Warp kernel copying 16-byte vectors; the update is compared with
+the faster of the two. On the ``cpu`` device the same loops run without graphs,
 timed with ``perf_counter`` (for tests and CI; those numbers are not a GPU claim).
 """
 from __future__ import annotations
@@ -16,6 +17,13 @@ from .southwell_warp import DeviceMotion, update_flat, update_paper
 from .warp_runtime import check_device, warp
 
 wp = warp()
+
+
+@wp.kernel
+def copy_vec4(src: wp.array(dtype=wp.vec4f), dst: wp.array(dtype=wp.vec4f)):
+    """``dst = src`` with 16-byte loads and stores: the bandwidth a simple kernel reaches."""
+    k = wp.tid()
+    dst[k] = src[k]
 
 
 def _median_per_frame(run_loop, device: str, frames: int, repeats: int) -> float:
@@ -54,6 +62,7 @@ def time_update(rest: np.ndarray, shot: np.ndarray, direction: np.ndarray, devic
     """Per-frame seconds of the precombined and the paper-form update, of a same-bytes device
     copy, and of one interactive frame (Python launch + synchronize)."""
     device = check_device(device)
+    wp.load_module(device=device)  # this module's copy kernel, compiled before any capture
     n = len(rest)
     velocity = shot[:, None] * direction
     motion = DeviceMotion(rest, velocity, device)
@@ -81,6 +90,13 @@ def time_update(rest: np.ndarray, shot: np.ndarray, direction: np.ndarray, devic
         for _ in range(frames):
             wp.copy(dst, src)
 
+    src4 = wp.zeros(-(-moved // 32), dtype=wp.vec4f, device=device)  # 16 B read + 16 B written each
+    dst4 = wp.empty_like(src4)
+
+    def copy_kernels():
+        for _ in range(frames):
+            wp.launch(copy_vec4, dim=src4.shape[0], inputs=[src4, dst4], device=device)
+
     paper_moved = 40 * n
     src_p = wp.zeros(paper_moved // 8, dtype=wp.float32, device=device)
     dst_p = wp.empty_like(src_p)
@@ -94,7 +110,8 @@ def time_update(rest: np.ndarray, shot: np.ndarray, direction: np.ndarray, devic
         "frames_per_graph": frames,
         "bytes_per_frame": moved,
         "precombined_s": _median_per_frame(_loop(device, precombined), device, frames, repeats),
-        "copy_same_bytes_s": _median_per_frame(_loop(device, copies), device, frames, repeats),
+        "memcpy_same_bytes_s": _median_per_frame(_loop(device, copies), device, frames, repeats),
+        "copy_kernel_same_bytes_s": _median_per_frame(_loop(device, copy_kernels), device, frames, repeats),
         "paper_bytes_per_frame": paper_moved,
         "paper_form_s": _median_per_frame(_loop(device, paper), device, frames, repeats),
         "paper_copy_same_bytes_s": _median_per_frame(_loop(device, paper_copies), device, frames, repeats),
@@ -110,6 +127,7 @@ def time_update(rest: np.ndarray, shot: np.ndarray, direction: np.ndarray, devic
     t1 = time.perf_counter()
     interactive()
     result["interactive_frame_s"] = (time.perf_counter() - t1) / frames if t1 > t0 else float("nan")
+    result["copy_same_bytes_s"] = min(result["memcpy_same_bytes_s"], result["copy_kernel_same_bytes_s"])
     result["ratio_to_copy"] = result["precombined_s"] / result["copy_same_bytes_s"]
     result["paper_ratio_to_copy"] = result["paper_form_s"] / result["paper_copy_same_bytes_s"]
     result["effective_tb_per_s"] = moved / result["precombined_s"] / 1e12

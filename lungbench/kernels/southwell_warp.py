@@ -396,6 +396,10 @@ def paper_directions(adjacency: sp.csr_matrix, shot: np.ndarray, start: np.ndarr
 
 
 def warm_up(device: str) -> None:
-    """Compile and load this module's kernels for ``device`` (kept out of every timer)."""
+    """Compile and load every kernel the solvers use on ``device`` — this module's and Warp's CG
+    and sparse ones — by solving a 4-vertex ring, so that no compile lands in a timer."""
     device = check_device(device)
     wp.load_module(device=device)
+    ring = sp.csr_matrix(np.roll(np.eye(4), 1, axis=1) + np.roll(np.eye(4), -1, axis=1))
+    for solver in WARP_SOLVERS:
+        solve(solver, ring, np.ones(4), 0.5, "normalized", 1e-6, device)
