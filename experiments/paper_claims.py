@@ -219,6 +219,7 @@ def report(folder: Path, figures: Path) -> str:
         "(72 bytes a vertex: rest and velocity read, positions written), timed in the same run;",
         "a frame includes the exact cubic volume solve. CPU: " + f"`{rates.device.iloc[0]}`.",
         "",
+        *_gpu_frame_rates(folder, rates),
         "### Rest and inhaled lung (cf. the paper's figures 6–8)",
         "",
         "![rest and inhaled](figures/rest_inhaled.png)",
@@ -235,6 +236,35 @@ def report(folder: Path, figures: Path) -> str:
                   f"field unchanged to {t.shot_change.max():.1e} relative, at the same solver work: the",
                   "paper's claim holds for a *uniform* stiffness change (see `stiffness` for a stiff tumour)."]
     return "\n".join(lines)
+
+
+def _gpu_frame_rates(folder: Path, rates) -> list[str]:
+    """The same sizes on the GPU, from ``make bench-gpu`` (``gpu/scaling/kernel.csv``), when it ran."""
+    kernel_csv = folder.parent / "gpu" / "scaling" / "kernel.csv"
+    meta_json = folder.parent / "gpu" / "metadata.json"
+    if not kernel_csv.exists():
+        return ["GPU: not run here (`make bench-gpu` on a CUDA machine adds it).", ""]
+    import json
+
+    card = json.loads(meta_json.read_text()).get("gpu", "unknown card") if meta_json.exists() else "unknown card"
+    k = read_table(kernel_csv)
+    k = k[k.n_vertices.isin(rates.n_vertices)].copy()
+    k["update_us"] = k.precombined_s * 1e6
+    k["fps"] = 1.0 / k.precombined_s
+    k["interactive_frame_us"] = k.interactive_frame_s * 1e6
+    k["interactive_fps"] = 1.0 / k.interactive_frame_s
+    return [
+        f"### Frame rate of the per-frame update (Warp, {card})",
+        "",
+        k[["n_vertices", "update_us", "fps", "ratio_to_copy", "interactive_frame_us", "interactive_fps"]].to_markdown(
+            index=False, floatfmt=".4g"),
+        "",
+        "`update_us`: one frame inside a CUDA graph of frames (the GPU's own cost); `ratio_to_copy` is",
+        "against a device copy of the same bytes in the same run; `interactive_frame_us`: one frame",
+        "launched from Python and synchronized. Positions stay on the device, as in the paper's vertex",
+        "shader. From `gpu/scaling/kernel.csv` (see the GPU section).",
+        "",
+    ]
 
 
 def _nurbs_section(folder: Path, ops) -> list[str]:

@@ -232,26 +232,17 @@ def report(folder: Path, figures: Path) -> str:
     ])
 
 
-def report_gpu(folder: Path, figures: Path, card: str) -> str:
-    rows = read_table(folder / "ladder.csv")
-    kernel = read_table(folder / "kernel.csv")
-    solve = read_table(folder / "solve.csv")
-    k = kernel.copy()
+def _kernel_section(k) -> list[str]:
+    k = k.copy()
     for col in ("precombined_s", "memcpy_same_bytes_s", "copy_kernel_same_bytes_s", "paper_form_s",
                 "paper_copy_same_bytes_s", "interactive_frame_s"):
-        k[col[:-2] + "_us"] = k[col] * 1e6
-    kt = k[["n_vertices", "bytes_per_frame", "precombined_us", "memcpy_same_bytes_us", "copy_kernel_same_bytes_us",
-            "ratio_to_copy",
-            "effective_tb_per_s", "paper_form_us", "paper_copy_same_bytes_us", "paper_ratio_to_copy",
-            "interactive_frame_us"]]
+        if col in k:  # rows of an older run may lack the copy-kernel baseline
+            k[col[:-2] + "_us"] = k[col] * 1e6
+    kt = k[[c for c in ("n_vertices", "bytes_per_frame", "precombined_us", "memcpy_same_bytes_us",
+                        "copy_kernel_same_bytes_us", "ratio_to_copy", "effective_tb_per_s", "paper_form_us",
+                        "paper_copy_same_bytes_us", "paper_ratio_to_copy", "interactive_frame_us") if c in k]]
     big = k.iloc[-1]
-    solve_t = solve.copy()
-    solve_t["ms"] = solve_t.seconds * 1e3
-    cols = [c for c in ("rho", "physical_rho", "device", "solver", "status", "iterations", "ms", "residual", "reason")
-            if c in solve_t]
-    return "\n".join([
-        f"Card: **{card}**. Every number in this section was measured on it, in one `make bench-gpu` run.",
-        "",
+    return [
         "### Per-frame update on the device",
         "",
         kt.to_markdown(index=False, floatfmt=".3g"),
@@ -268,17 +259,65 @@ def report_gpu(folder: Path, figures: Path, card: str) -> str:
         f"At {int(big.n_vertices):,} vertices the update takes {big.precombined_us:.1f} µs, "
         f"{big.ratio_to_copy:.3f}× the same-bytes copy ({big.effective_tb_per_s:.2f} TB/s).",
         "",
-        "### The shot solve on the GPU (tol = max unshot / f)",
-        "",
-        solve_t[cols].to_markdown(index=False, floatfmt=".4g"),
-        "",
-        "### Runs through the harness on `cuda:0`",
-        "",
-        _plot(rows, figures, "scaling_gpu.png", f"GPU ({card}): time against vertex count"),
-        "",
-        _ladder_table(rows),
-        "",
-        "Here a frame includes copying the positions back to the host (the harness computes its",
-        "metrics there), so it measures PCIe, not the kernel; the kernel table above is the GPU",
-        "frame cost.",
-    ])
+    ]
+
+
+def _solve_plot(solve, figures: Path, card: str) -> str:
+    import matplotlib.pyplot as plt
+
+    from lungbench.plotting import save
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ok = solve[solve.status == "ok"]
+    for (device, solver), g in ok.groupby(["device", "solver"], sort=False):
+        where = "host" if device == "host" else "GPU"
+        ax.loglog(g.one_minus_rho, g.seconds, "o-", label=f"{solver} ({where})")
+    ax.invert_xaxis()
+    ax.set_xlabel("1 − ρ (→ 0: stiffer)")
+    ax.set_ylabel("solve time to tol (s)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    n = int(solve.n_vertices.iloc[0])
+    ax.set_title(f"Shot solve at {n:,} vertices ({card})", fontsize=9)
+    save(fig, figures / "scaling_gpu_solve.png")
+    return "![GPU solve cost against rho](figures/scaling_gpu_solve.png)"
+
+
+def _solve_section(solve, figures: Path, card: str) -> list[str]:
+    s = solve.copy()
+    s["ms"] = s.seconds * 1e3
+    cols = [c for c in ("rho", "physical_rho", "device", "solver", "status", "iterations", "ms", "residual", "reason")
+            if c in s]
+    lines = ["### The shot solve on the GPU (tol = max unshot / f)", "", s[cols].to_markdown(index=False, floatfmt=".4g"),
+             "", _solve_plot(s, figures, card), ""]
+    first = s[(s.rho == s.rho.min()) & (s.status == "ok")]
+    if len(first):
+        parts = [f"{r.solver} on the {'host' if r.device == 'host' else 'GPU'} {r.ms:.1f} ms ({int(r.iterations)} "
+                 f"{'iterations' if r.solver == 'cg' else 'sweeps' if r.solver == 'jacobi' else 'rounds'})"
+                 for r in first.itertuples()]
+        lines += [f"At {int(s.n_vertices.iloc[0]):,} vertices and ρ = {s.rho.min():g}: " + "; ".join(parts) + ".",
+                  "Jacobi and Parallel Southwell need iterations growing like 1/(1−ρ), CG like 1/√(1−ρ); a "
+                  "solver whose time at a smaller ρ predicts more than `solve_max_seconds` is skipped.", ""]
+    return lines
+
+
+def report_gpu(folder: Path, figures: Path, card: str) -> str:
+    lines = [f"Card: **{card}**. Every number in this section was measured on it, in one `make bench-gpu` run.", ""]
+    if (folder / "kernel.csv").exists():
+        lines += _kernel_section(read_table(folder / "kernel.csv"))
+    if (folder / "solve.csv").exists():
+        lines += _solve_section(read_table(folder / "solve.csv"), figures, card)
+    if (folder / "ladder.csv").exists():
+        rows = read_table(folder / "ladder.csv")
+        lines += [
+            "### Runs through the harness on `cuda:0`",
+            "",
+            _plot(rows, figures, "scaling_gpu.png", f"GPU ({card}): time against vertex count"),
+            "",
+            _ladder_table(rows),
+            "",
+            "Here a frame includes copying the positions back to the host (the harness computes its",
+            "metrics there), so it measures PCIe, not the kernel; the kernel table above is the GPU",
+            "frame cost.",
+        ]
+    return "\n".join(lines)
