@@ -253,6 +253,7 @@ def _gpu_frame_rates(folder: Path, rates) -> list[str]:
     k["fps"] = 1.0 / k.precombined_s
     k["interactive_frame_us"] = k.interactive_frame_s * 1e6
     k["interactive_fps"] = 1.0 / k.interactive_frame_s
+    k["n_vertices"] = k.n_vertices.map("{:,}".format)
     return [
         f"### Frame rate of the per-frame update (Warp, {card})",
         "",

@@ -56,7 +56,9 @@ def steps(cfg: dict, gpu: bool = False) -> int:
     return len(runs) * len(cfg["sizes"]) + extra
 
 
-def _run_ladder(cfg, runs, progress) -> list[dict]:
+def _run_ladder(cfg, runs, progress, out: Path | None = None) -> list[dict]:
+    """The ladder rows; ``out``, when given, is rewritten after each run (an interrupted study
+    keeps what it measured)."""
     rows = []
     for entry in runs:
         # one discarded run at the smallest size first: JIT compiles and first-touch costs stay out of the rows
@@ -79,6 +81,8 @@ def _run_ladder(cfg, runs, progress) -> list[dict]:
                 for key in ("param_backend", "param_device", "param_solver", "param_integrator"):
                     if key in summary:
                         rows[-1][key.removeprefix("param_")] = summary[key]
+            if out is not None:
+                write_table(out, rows)
             if progress is not None:
                 progress.update(1)
     return rows
@@ -152,12 +156,12 @@ def method_cases(cfg: dict) -> list[tuple[str, dict]]:
 
 def run(cfg: dict, out: Path, progress=None, gpu: bool = False) -> None:
     if not gpu:
-        write_table(out / "ladder.csv", _run_ladder(cfg, _entries(cfg, "runs"), progress))
+        _run_ladder(cfg, _entries(cfg, "runs"), progress, out / "ladder.csv")
         return
     # the device studies first: they are short, and the headline numbers
     write_table(out / "kernel.csv", _kernel_rows(cfg, progress))
     _solve_rows(cfg, progress, out / "solve.csv")
-    write_table(out / "ladder.csv", _run_ladder(cfg, _entries(cfg, "gpu_runs"), progress))
+    _run_ladder(cfg, _entries(cfg, "gpu_runs"), progress, out / "ladder.csv")
 
 
 def fitted_slopes(rows, x="n_vertices", ys=("prepare_s", "frame_median_s"), min_n: int = 4_000) -> list[dict]:
@@ -232,16 +236,17 @@ def report(folder: Path, figures: Path) -> str:
     ])
 
 
-def _kernel_section(k) -> list[str]:
-    k = k.copy()
+def _kernel_section(kernel_rows) -> list[str]:
+    k = kernel_rows.copy()
     for col in ("precombined_s", "memcpy_same_bytes_s", "copy_kernel_same_bytes_s", "paper_form_s",
                 "paper_copy_same_bytes_s", "interactive_frame_s"):
         if col in k:  # rows of an older run may lack the copy-kernel baseline
             k[col[:-2] + "_us"] = k[col] * 1e6
+    k["n_vertices"] = k.n_vertices.map("{:,}".format)
     kt = k[[c for c in ("n_vertices", "bytes_per_frame", "precombined_us", "memcpy_same_bytes_us",
                         "copy_kernel_same_bytes_us", "ratio_to_copy", "effective_tb_per_s", "paper_form_us",
                         "paper_copy_same_bytes_us", "paper_ratio_to_copy", "interactive_frame_us") if c in k]]
-    big = k.iloc[-1]
+    big = kernel_rows.iloc[-1]
     return [
         "### Per-frame update on the device",
         "",
@@ -256,7 +261,7 @@ def _kernel_section(k) -> list[str]:
         "memcpy. `interactive_frame`: one frame launched from Python (a recorded launch, s as an "
         "argument) and synchronized — the launch cost that dominates small meshes.",
         "",
-        f"At {int(big.n_vertices):,} vertices the update takes {big.precombined_us:.1f} µs, "
+        f"At {int(big.n_vertices):,} vertices the update takes {big.precombined_s * 1e6:.1f} µs, "
         f"{big.ratio_to_copy:.3f}× the same-bytes copy ({big.effective_tb_per_s:.2f} TB/s).",
         "",
     ]
@@ -286,9 +291,15 @@ def _solve_plot(solve, figures: Path, card: str) -> str:
 def _solve_section(solve, figures: Path, card: str) -> list[str]:
     s = solve.copy()
     s["ms"] = s.seconds * 1e3
-    cols = [c for c in ("rho", "physical_rho", "device", "solver", "status", "iterations", "ms", "residual", "reason")
-            if c in s]
-    lines = ["### The shot solve on the GPU (tol = max unshot / f)", "", s[cols].to_markdown(index=False, floatfmt=".4g"),
+    shown = s.copy()
+    shown["rho"] = [f"{r:.6g}" for r in s.rho]  # the physical ρ is 1 − 1.6e-5 at 3 M vertices
+    shown["iterations"] = s.iterations.astype("Int64")
+    if "reason" in shown:
+        shown["reason"] = shown.reason.fillna("")
+    cols = [c for c in ("rho", "one_minus_rho", "physical_rho", "device", "solver", "status", "iterations", "ms",
+                        "residual", "reason") if c in shown]
+    lines = ["### The shot solve on the GPU (tol = max unshot / f)", "",
+             shown[cols].to_markdown(index=False, floatfmt=".4g"),
              "", _solve_plot(s, figures, card), ""]
     first = s[(s.rho == s.rho.min()) & (s.status == "ok")]
     if len(first):
@@ -298,26 +309,55 @@ def _solve_section(solve, figures: Path, card: str) -> list[str]:
         lines += [f"At {int(s.n_vertices.iloc[0]):,} vertices and ρ = {s.rho.min():g}: " + "; ".join(parts) + ".",
                   "Jacobi and Parallel Southwell need iterations growing like 1/(1−ρ), CG like 1/√(1−ρ); a "
                   "solver whose time at a smaller ρ predicts more than `solve_max_seconds` is skipped.", ""]
+        by = {r.solver: r for r in first.itertuples() if r.device != "host"}
+        if "jacobi" in by and "parallel" in by:
+            j, q = by["jacobi"], by["parallel"]
+            lines += [f"Parallel Southwell does {q.work / j.work:.2f}× Jacobi's work (edge visits) but needs "
+                      f"{q.iterations / j.iterations:.0f}× its rounds; on the GPU each round is two launches over "
+                      "every vertex, so rounds, not work, set the time.", ""]
+        host = s[(s.device == "host") & (s.status == "ok")]
+        if len(host):
+            lines += ["The host CG time includes building the symmetrized system and, every iteration, the "
+                      "shooting residual kept for the convergence history; the GPU timers start after the "
+                      "system is on the device.", ""]
     return lines
 
 
 def report_gpu(folder: Path, figures: Path, card: str) -> str:
-    lines = [f"Card: **{card}**. Every number in this section was measured on it, in one `make bench-gpu` run.", ""]
+    lines = [f"Card: **{card}**. Every number in this section was measured on it, in one `make bench-gpu` run "
+             "unless a table names another.", ""]
     if (folder / "kernel.csv").exists():
         lines += _kernel_section(read_table(folder / "kernel.csv"))
     if (folder / "solve.csv").exists():
         lines += _solve_section(read_table(folder / "solve.csv"), figures, card)
     if (folder / "ladder.csv").exists():
         rows = read_table(folder / "ladder.csv")
+        lines += ["### Runs through the harness on `cuda:0`", "", *_ladder_provenance(folder)]
         lines += [
-            "### Runs through the harness on `cuda:0`",
-            "",
             _plot(rows, figures, "scaling_gpu.png", f"GPU ({card}): time against vertex count"),
             "",
             _ladder_table(rows),
+            "",
+            "Fitted log-log slopes (n ≥ 4 000; 1 = linear):",
+            "",
+            pd.DataFrame(fitted_slopes(rows)).to_markdown(index=False, floatfmt=".2f"),
             "",
             "Here a frame includes copying the positions back to the host (the harness computes its",
             "metrics there), so it measures PCIe, not the kernel; the kernel table above is the GPU",
             "frame cost.",
         ]
     return "\n".join(lines)
+
+
+def _ladder_provenance(folder: Path) -> list[str]:
+    """A note when the ladder rows come from another run than the rest (``ladder_metadata.json``)."""
+    meta_path = folder / "ladder_metadata.json"
+    if not meta_path.exists():
+        return []
+    import json
+
+    meta = json.loads(meta_path.read_text())
+    return [f"These rows come from another `make bench-gpu` run: {meta.get('gpu', 'unknown card')}, "
+            f"git {meta.get('git_sha', '?')}, started {meta.get('started', '?')} "
+            f"({meta.get('cpu_count', '?')}-core `{meta.get('cpu', '?')}` host); the run that made the tables "
+            "above ran out of its time slot before its ladder was done. " + meta.get("note", ""), ""]

@@ -45,7 +45,7 @@ def write_report(folder: Path) -> Path:
             parts += [f"# GPU runs ({gpu_meta.get('gpu') or 'unknown card'})", "",
                       f"From `{gpu.name}/` (`make bench-gpu`, git {gpu_meta.get('git_sha')}, "
                       f"{gpu_meta.get('cpu_count')}-core `{gpu_meta.get('cpu')}` host); its own report is "
-                      f"[gpu/REPORT.md](gpu/REPORT.md).", ""]
+                      f"[gpu/REPORT.md](gpu/REPORT.md). {gpu_meta.get('note', '')}", ""]
             parts += _gpu_sections(gpu, figures, gpu_meta)
     path = folder / "REPORT.md"
     atomic_write_text(path, "\n".join(parts))

@@ -119,4 +119,16 @@ def test_device_timing_runs(device):
     n = 500
     r = time_update(rng.normal(size=(n, 3)), rng.uniform(1, 2, n), rng.normal(size=(n, 3)), device, frames=4, repeats=2)
     assert r["bytes_per_frame"] == 3 * 16 * -(-3 * n // 4)
-    assert all(r[k] > 0 for k in ("precombined_s", "copy_same_bytes_s", "paper_form_s"))
+    assert all(r[k] > 0 for k in ("precombined_s", "memcpy_same_bytes_s", "copy_kernel_same_bytes_s", "paper_form_s"))
+    assert r["copy_same_bytes_s"] == min(r["memcpy_same_bytes_s"], r["copy_kernel_same_bytes_s"])
+    assert r["ratio_to_copy"] == pytest.approx(r["precombined_s"] / r["copy_same_bytes_s"])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_copy_kernel_copies(device):
+    from lungbench.kernels.device_timing import copy_vec4
+
+    src = wp.array(np.arange(40, dtype=np.float32).reshape(10, 4), dtype=wp.vec4f, device=device)
+    dst = wp.zeros_like(src)
+    wp.launch(copy_vec4, dim=10, inputs=[src, dst], device=device)
+    assert np.array_equal(dst.numpy(), src.numpy())
