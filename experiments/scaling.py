@@ -330,6 +330,7 @@ def report_gpu(folder: Path, figures: Path, card: str) -> str:
         lines += _kernel_section(read_table(folder / "kernel.csv"))
     if (folder / "solve.csv").exists():
         lines += _solve_section(read_table(folder / "solve.csv"), figures, card)
+    lines += _beside_the_cpu(folder)
     if (folder / "ladder.csv").exists():
         rows = read_table(folder / "ladder.csv")
         lines += ["### Runs through the harness on `cuda:0`", "", *_ladder_provenance(folder)]
@@ -361,3 +362,39 @@ def _ladder_provenance(folder: Path) -> list[str]:
             f"git {meta.get('git_sha', '?')}, started {meta.get('started', '?')} "
             f"({meta.get('cpu_count', '?')}-core `{meta.get('cpu', '?')}` host); the run that made the tables "
             "above ran out of its time slot before its ladder was done. " + meta.get("note", ""), ""]
+
+
+def _beside_the_cpu(folder: Path) -> list[str]:
+    """The largest mesh's GPU numbers next to the CPU path's, from the CPU bench beside ``gpu/``."""
+    cpu_root = folder.parent.parent
+    rates_csv, ladder_csv, cpu_meta = (cpu_root / "paper_claims" / "frame_rates.csv", cpu_root / "scaling" / "ladder.csv",
+                                       cpu_root / "metadata.json")
+    if not ((folder / "kernel.csv").exists() and rates_csv.exists() and ladder_csv.exists() and cpu_meta.exists()):
+        return []
+    import json
+
+    meta = json.loads(cpu_meta.read_text())
+    kernel, rates, ladder = read_table(folder / "kernel.csv"), read_table(rates_csv), read_table(ladder_csv)
+    n = int(kernel.n_vertices.max())
+    rate = rates[rates.n_vertices == n]
+    cpu_run = ladder[(ladder.n_vertices == n) & (ladder.status == "ok") & (ladder.label == "southwell[solver=cg]")]
+    if rate.empty or cpu_run.empty:
+        return []
+    gpu_frame = float(kernel[kernel.n_vertices == n].precombined_s.iloc[0])
+    cpu_frame = float(rate.frame_median_s.iloc[0])
+    lines = [f"### Beside the CPU path, {n:,} vertices", "",
+             "| | GPU (this card) | CPU (the `make bench` machine) |", "|---|---|---|",
+             f"| per-frame update | {gpu_frame * 1e6:.1f} µs | {cpu_frame * 1e3:.1f} ms (NumPy, with the volume "
+             f"solve; {float(rate.ratio_to_copy.iloc[0]):.2f}× an `np.copyto` of its bytes) |"]
+    if (folder / "solve.csv").exists():
+        solve = read_table(folder / "solve.csv")
+        first = solve[(solve.rho == solve.rho.min()) & (solve.status == "ok") & (solve.device != "host")]
+        if len(first):
+            best = first.sort_values("seconds").iloc[0]
+            lines.append(f"| shot solve, ρ = {best.rho:g} | {best.seconds * 1e3:.1f} ms ({best.solver}) | "
+                         f"prepare with SciPy CG {float(cpu_run.prepare_s.iloc[0]):.1f} s (solve and every "
+                         "precomputation) |")
+    lines += ["", f"CPU: {meta.get('cpu_count')}-core `{meta.get('cpu')}`, from `paper_claims` and `scaling` "
+              f"(git {meta.get('git_sha')}). Different machines: the ratio is the two set-ups side by side, "
+              f"not a same-run baseline; the update is {cpu_frame / gpu_frame:,.0f}× faster on the GPU.", ""]
+    return lines
