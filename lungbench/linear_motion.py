@@ -66,12 +66,16 @@ class LinearMotion:
             return self._out
         return blocked_update(self.rest, self.velocity, s, self._out)
 
-    def _frame_per_lung(self, target_volume: float) -> np.ndarray:
+    def lung_scalars(self, target_volume: float) -> np.ndarray:
+        """The scalar of each lung at ``target_volume`` (meshes of several lungs)."""
         from .volume_control import lung_targets
 
         rest_volumes = [c.rest_volume for c in self.lung_controls]
-        targets = lung_targets(target_volume, rest_volumes, self.shares)
-        s = np.array([c.solve(float(t)) for c, t in zip(self.lung_controls, targets)])
+        targets = lung_targets(target_volume, rest_volumes, self.shares, total_rest=self.control.rest_volume)
+        return np.array([c.solve(float(t)) for c, t in zip(self.lung_controls, targets)])
+
+    def _frame_per_lung(self, target_volume: float) -> np.ndarray:
+        s = self.lung_scalars(target_volume)
         if np.all(s == 0.0):
             self._out[...] = self.rest
             return self._out

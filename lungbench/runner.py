@@ -195,7 +195,8 @@ class PerLung:
         self.faces = [mesh.faces[mesh.components[mesh.faces[:, 0]] == c] for c in range(mesh.n_components)]
         self.rest = np.array([geometry.signed_volume(mesh.vertices, f) for f in self.faces])
         self.shares = shares
-        self.split = lambda total: lung_targets(total, self.rest, shares)
+        whole = float(mesh.volume)
+        self.split = lambda total: lung_targets(total, self.rest, shares, total_rest=whole)
         self.excursion = np.abs(np.array([self.split(t) for t in targets]) - self.rest).max(axis=0)
 
     def metrics(self, positions, total_target: float) -> dict:

@@ -98,9 +98,11 @@ class CubicVolumeControl:
         return float(s) if polished is None else polished
 
 
-def lung_targets(total_target: float, rest_volumes, shares=()) -> np.ndarray:
+def lung_targets(total_target: float, rest_volumes, shares=(), total_rest: float | None = None) -> np.ndarray:
     """Each lung's target volume: the change of the total split by ``shares`` (default: in
-    proportion to the lungs' rest volumes)."""
+    proportion to the lungs' rest volumes). The change is taken from ``total_rest`` when given
+    (the whole mesh's rest volume: at exactly that target every lung gets exactly its rest volume,
+    though the lungs' volumes, summed, may differ from it in the last bits)."""
     from .errors import UserError
 
     rest = np.asarray(rest_volumes, dtype=float)
@@ -112,4 +114,5 @@ def lung_targets(total_target: float, rest_volumes, shares=()) -> np.ndarray:
             raise UserError(f"lung_shares {list(shares)} must be {len(rest)} non-negative numbers (one per lung) "
                             "with a positive sum")
         weights = weights / weights.sum()
-    return rest + weights * (float(total_target) - rest.sum())
+    change = float(total_target) - (rest.sum() if total_rest is None else float(total_rest))
+    return rest + weights * change

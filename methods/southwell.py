@@ -123,15 +123,29 @@ class Southwell(Method):
             self.direction = dirs.directions(p["direction"], mesh, self.shot)
         self.motion = LinearMotion.for_mesh(mesh, self.shot[:, None] * self.direction, p["volume_control"], scenario)
         self.device_motion = None
-        if self._on_device and self.motion.components is None:  # several lungs: per-lung s, on the host
+        self.update_on = "host"
+        if self._on_device:
             from lungbench.kernels import southwell_warp
 
-            self.device_motion = southwell_warp.DeviceMotion(self.motion.rest, self.motion.velocity, p["device"])
+            starts = None
+            if self.motion.components is not None:
+                starts = southwell_warp.lung_blocks(self.motion.components)
+            if self.motion.components is None or starts is not None:
+                self.device_motion = southwell_warp.DeviceMotion(self.motion.rest, self.motion.velocity, p["device"],
+                                                                 starts)
+                self.update_on = p["device"]
+            else:  # lungs interleaved in the vertex order: per-lung s on the host
+                self.update_on = "host (the lungs' vertices are interleaved; renumber them lung by lung)"
         self._strain = strain
 
     def frame(self, target_volume):
         if self.device_motion is None:
             return self.motion.frame(target_volume)
+        if self.motion.components is not None:
+            s = self.motion.lung_scalars(target_volume)
+            if np.all(s == 0.0):
+                return self.motion.rest  # the rest mesh, exactly
+            return self.device_motion.positions_per_lung(s)
         s = self.motion.control.solve(target_volume)
         if s == 0.0:
             return self.motion.rest  # the rest mesh, exactly
@@ -146,6 +160,7 @@ class Southwell(Method):
             "solver_work": r.work,
             "solver_residual": r.residual,
             "solver_s": r.seconds,
+            "update_on": self.update_on,
         }
 
     def fields(self):

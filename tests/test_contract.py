@@ -55,3 +55,12 @@ def test_unknown_parameter_lists_valid(name):
 def test_unknown_method_lists_valid():
     with pytest.raises(UserError, match="valid methods: .*southwell"):
         registry.get("nope")
+
+
+@pytest.mark.parametrize("name", [n for n in METHODS if not registry.get(n).stateful])
+def test_rest_volume_gives_the_rest_mesh_with_two_lungs(name):
+    """Per-lung volume control: at the whole mesh's rest volume every lung is exactly at rest."""
+    mesh = load_mesh("phantom-pair:255")
+    m = registry.create(name)
+    m.prepare(mesh, scenarios.get("upright"))
+    assert np.array_equal(m.frame(mesh.volume), mesh.vertices)

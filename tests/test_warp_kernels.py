@@ -7,6 +7,7 @@ from lungbench import directions as dirs
 from lungbench import registry, scenarios, shooting
 from lungbench.kernels import southwell_warp as sw
 from lungbench.kernels.warp_runtime import warp
+from lungbench.loading import load_mesh
 
 wp = warp()
 # cpu needs Warp's CPU compiler (the trimmed GPU-machine install has none); CI always has it
@@ -132,3 +133,47 @@ def test_copy_kernel_copies(device):
     dst = wp.zeros_like(src)
     wp.launch(copy_vec4, dim=10, inputs=[src, dst], device=device)
     assert np.array_equal(dst.numpy(), src.numpy())
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_two_lungs_update_on_the_device(device):
+    """One scalar per lung on the device equals the host's per-lung frame, and a 4-float vector
+    straddling the two lungs takes each lung's own scalar."""
+    mesh = load_mesh("phantom-pair:1000")
+    scenario = scenarios.get("upright")
+    ref = registry.create("southwell", solver="direct")
+    ref.prepare(mesh, scenario)
+    m = registry.create("southwell", solver="jacobi", backend="warp", device=device)
+    m.compile()
+    m.prepare(mesh, scenario)
+    assert m.stats()["update_on"] == device
+    for f in (1.0, 1.1, 0.97):
+        x, x_ref = m.frame(mesh.volume * f), ref.frame(mesh.volume * f).copy()
+        np.testing.assert_allclose(x, x_ref, atol=1e-4 * np.abs(x_ref).max())
+    assert np.array_equal(m.frame(mesh.volume), mesh.vertices)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_block_kernel_on_random_blocks(device):
+    rng = np.random.default_rng(5)
+    n, starts = 11, np.array([0, 3, 3, 7])  # an empty lung (label 2) and a block edge inside a vector
+    rest, w, s = rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), rng.uniform(-1, 1, 4)
+    labels = np.repeat(np.arange(4), np.diff(np.append(starts, n)))
+    assert np.array_equal(sw.lung_blocks(labels), starts)
+    got = sw.DeviceMotion(rest, w, device, starts).positions_per_lung(s)
+    np.testing.assert_allclose(got, rest + s[labels][:, None] * w, rtol=F32, atol=F32 * 10)
+
+
+def test_interleaved_lungs_update_on_the_host():
+    assert sw.lung_blocks(np.array([0, 1, 0, 1])) is None
+    mesh = load_mesh("phantom-pair:255")
+    order = np.argsort(np.arange(mesh.n_vertices) % 2, kind="stable")  # lungs interleaved after this
+    inverse = np.argsort(order)
+    from lungbench.mesh import Mesh
+
+    shuffled = Mesh(mesh.vertices[order], inverse[mesh.faces])
+    assert sw.lung_blocks(shuffled.components) is None
+    m = registry.create("southwell", solver="jacobi", backend="warp", device="cpu" if "cpu" in DEVICES else "cuda:0")
+    m.prepare(shuffled, scenarios.get("upright"))
+    assert m.stats()["update_on"].startswith("host (the lungs' vertices are interleaved")
+    assert np.isfinite(m.frame(shuffled.volume * 1.1)).all()

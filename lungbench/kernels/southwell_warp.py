@@ -57,6 +57,37 @@ def update_paper(rest: wp.array(dtype=wp.vec3f), shot: wp.array(dtype=wp.float32
     out[i] = rest[i] + (shot[i] * s[frame]) * direction[i]
 
 
+@wp.func
+def block_scale(starts: wp.array(dtype=wp.int32), s: wp.array(dtype=wp.float32), f: int):
+    """The scalar of the lung whose block holds flat coordinate ``f`` (block b starts at ``starts[b]``)."""
+    value = s[0]
+    for b in range(1, s.shape[0]):
+        if f >= starts[b]:
+            value = s[b]
+    return value
+
+
+@wp.kernel
+def update_blocks(rest: wp.array(dtype=wp.vec4f), velocity: wp.array(dtype=wp.vec4f), starts: wp.array(dtype=wp.int32),
+                  s: wp.array(dtype=wp.float32), out: wp.array(dtype=wp.vec4f)):
+    """:func:`update_flat` with one scalar per lung, the lungs contiguous blocks of vertices (a
+    4-float vector may straddle two lungs: each float takes its own lung's scalar)."""
+    k = wp.tid()
+    f = 4 * k
+    scale = wp.vec4f(block_scale(starts, s, f), block_scale(starts, s, f + 1), block_scale(starts, s, f + 2),
+                     block_scale(starts, s, f + 3))
+    out[k] = rest[k] + wp.cw_mul(scale, velocity[k])
+
+
+def lung_blocks(components) -> np.ndarray | None:
+    """The first vertex of each lung when every lung is one contiguous run of vertices, in label
+    order (as meshes merged lung by lung are); else None."""
+    c = np.asarray(components)
+    if np.any(np.diff(c) < 0):
+        return None
+    return np.searchsorted(c, np.arange(int(c.max()) + 1)).astype(np.int64)
+
+
 def flat_vec4(points: np.ndarray, device: str):
     """``(n, 3)`` float array → a padded ``vec4f`` Warp array of its ``3n`` coordinates."""
     flat = np.ascontiguousarray(points, dtype=np.float32).reshape(-1)
@@ -73,11 +104,11 @@ def unflat(array, n: int) -> np.ndarray:
 class DeviceMotion:
     """``x(s) = x⁰ + s·w`` held on a Warp device, in float32.
 
-    :meth:`positions` is the per-frame work of a method (launch, then read back to the host);
-    :meth:`frame_loop_graph` captures many frames in one CUDA graph, for timing the kernel alone.
+    :meth:`positions` is the per-frame work of a method (launch, then read back to the host).
+    With ``lung_starts`` (see :func:`lung_blocks`), :meth:`positions_per_lung` takes one s per lung.
     """
 
-    def __init__(self, rest: np.ndarray, velocity: np.ndarray, device: str):
+    def __init__(self, rest: np.ndarray, velocity: np.ndarray, device: str, lung_starts=None):
         self.n = len(rest)
         self.device = device
         self.rest = flat_vec4(rest, device)
@@ -87,6 +118,10 @@ class DeviceMotion:
         self.host = wp.empty(self.out.shape, dtype=wp.vec4f, device="cpu", pinned=pinned)
         self._cmd = wp.launch(update_scalar_s, dim=self.rest.shape[0], inputs=[self.rest, self.velocity, 0.0, self.out],
                               device=device, record_cmd=True)
+        self.starts = self.lung_s = None
+        if lung_starts is not None:
+            self.starts = wp.array(3 * np.asarray(lung_starts, dtype=np.int32), dtype=wp.int32, device=device)
+            self.lung_s = wp.zeros(len(lung_starts), dtype=wp.float32, device=device)
 
     @property
     def bytes_per_frame(self) -> int:
@@ -100,6 +135,18 @@ class DeviceMotion:
     def positions(self, s: float) -> np.ndarray:
         """Positions at s as a host ``(n, 3)`` float32 view (valid until the next call)."""
         self.launch(s)
+        return self._read_back()
+
+    def positions_per_lung(self, s: np.ndarray) -> np.ndarray:
+        """Positions with ``s[b]`` for lung b, as :meth:`positions` returns them."""
+        if self.starts is None:
+            raise ValueError("positions_per_lung needs lung_starts")
+        self.lung_s.assign(np.asarray(s, dtype=np.float32))
+        wp.launch(update_blocks, dim=self.rest.shape[0], inputs=[self.rest, self.velocity, self.starts, self.lung_s,
+                                                                 self.out], device=self.device)
+        return self._read_back()
+
+    def _read_back(self) -> np.ndarray:
         if self.host.device != self.out.device:
             wp.copy(self.host, self.out)
             wp.synchronize_device(self.device)
