@@ -65,7 +65,7 @@ def tet_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = 1.5, mi
     ``max_volume`` > 0 bounds the tetrahedra's volume."""
     import tetgen
 
-    from .kernels.warp_runtime import native_output_silenced
+    from .native import native_output_silenced
 
     V = np.ascontiguousarray(vertices, dtype=np.float64)
     F = np.ascontiguousarray(faces, dtype=np.int32)

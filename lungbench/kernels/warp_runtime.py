@@ -1,29 +1,11 @@
 """Warp set-up shared by the kernels: initialise once, quietly, and name devices."""
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
-import sys
 
 from ..errors import SkipRun, UserError
-
-
-@contextlib.contextmanager
-def native_output_silenced(fds=(1, 2)):
-    """Silence what native code writes to the process's stdout/stderr file descriptors."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = [os.dup(fd) for fd in fds]
-    try:
-        with open(os.devnull, "w") as devnull:
-            for fd in fds:
-                os.dup2(devnull.fileno(), fd)
-            yield
-    finally:
-        for fd, copy in zip(fds, saved):
-            os.dup2(copy, fd)
-            os.close(copy)
+from ..native import native_output_silenced
 
 
 @functools.lru_cache(maxsize=None)
