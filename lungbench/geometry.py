@@ -57,7 +57,18 @@ def scatter_faces_to_vertices(F: np.ndarray, values: np.ndarray, n: int) -> np.n
 
 def triangle_quality(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """``(m,)`` shape quality ``4√3·area / Σ edge²``: 1 for equilateral, 0 for degenerate."""
+    return _quality(*face_corners(V, F))
+
+
+def surface_measures(V: np.ndarray, F: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """``(signed_volume, face_area_vectors, triangle_quality)`` from one gather of the corners
+    (the per-frame metrics of a large mesh; each alone gathers them again)."""
     a, b, c = face_corners(V, F)
+    volume = float(np.einsum("ij,ij->", a, np.cross(b, c)) / 6.0)
+    return volume, 0.5 * np.cross(b - a, c - a), _quality(a, b, c)
+
+
+def _quality(a, b, c) -> np.ndarray:
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
     edge2 = (
         np.einsum("ij,ij->i", b - a, b - a)

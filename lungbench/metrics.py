@@ -29,12 +29,10 @@ def frame_metrics(mesh: Mesh, fields: ScenarioFields, positions: np.ndarray, tar
     """The metrics of one frame (volumes in mL, lengths in mm)."""
     if not np.all(np.isfinite(positions)):
         return {"status": "unstable", "reason": "non-finite positions"}
-    volume = geometry.signed_volume(positions, mesh.faces)
+    volume, area, quality = geometry.surface_measures(positions, mesh.faces)
     u = positions - mesh.vertices
     magnitude = np.linalg.norm(u, axis=1)
     rest_area = mesh.face_area_vectors
-    area = geometry.face_area_vectors(positions, mesh.faces)
-    quality = geometry.triangle_quality(positions, mesh.faces)
     base = magnitude[fields.dependent_band].mean()
     apex = magnitude[fields.nondependent_band].mean()
     miss = abs(volume - target_volume)

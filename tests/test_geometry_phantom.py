@@ -85,3 +85,24 @@ def test_mesh_rejects_bad_shapes():
 
     with pytest.raises(MeshError):
         Mesh(np.zeros((3, 2)), np.zeros((1, 3)))
+
+
+def test_surface_measures_equal_the_separate_functions():
+    from lungbench.loading import load_mesh
+
+    mesh = load_mesh("phantom:1000")
+    x = mesh.vertices + np.random.default_rng(0).normal(size=mesh.vertices.shape)
+    volume, area, quality = geometry.surface_measures(x, mesh.faces)
+    assert volume == geometry.signed_volume(x, mesh.faces)
+    assert np.array_equal(area, geometry.face_area_vectors(x, mesh.faces))
+    assert np.array_equal(quality, geometry.triangle_quality(x, mesh.faces))
+
+
+def test_edges_are_the_sorted_unique_undirected_pairs():
+    from lungbench.loading import load_mesh
+
+    mesh = load_mesh("phantom:1000")
+    F = mesh.faces
+    pairs = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    assert np.array_equal(mesh.edges, np.unique(pairs, axis=0))
+    assert len(mesh.edges) == 3 * len(F) // 2  # closed surface: every edge in two faces
