@@ -173,7 +173,10 @@ class MassSpring:
         A = (Dm @ K[keep][:, keep] @ Dm).tocsr()
         if A.shape[0] <= 3:
             return float(np.sqrt(max(np.linalg.eigvalsh(A.toarray()).max(), 0.0)))
-        lam = spla.eigsh(A, k=1, which="LA", return_eigenvectors=False, tol=1e-6, maxiter=20_000)[0]
+        # a fixed start vector: ARPACK's default one comes from a process-wide generator, which made
+        # ω_max (so dt and the substep counts) depend on what had been solved before
+        v0 = np.random.default_rng(0).standard_normal(A.shape[0])
+        lam = spla.eigsh(A, k=1, which="LA", return_eigenvectors=False, tol=1e-6, maxiter=20_000, v0=v0)[0]
         return float(np.sqrt(max(lam, 0.0)))
 
     def stable_dt(self, omega_max: float | None = None) -> float:

@@ -169,3 +169,15 @@ def test_out_of_range_parameters_are_refused(bad):
 
     with pytest.raises(UserError, match="mass_spring"):
         registry.create("mass_spring", **bad)
+
+
+def test_largest_frequency_does_not_depend_on_earlier_eigen_solves(small):
+    """ARPACK's default start vector comes from a generator shared by the process, so without a
+    fixed start the stable dt (and every substep count) changed with what ran before."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    _, _, system = small
+    first = system.largest_frequency()
+    spla.eigsh(sp.diags(np.arange(1.0, 50.0)), k=1, which="LA")  # moves ARPACK's generator on
+    assert system.largest_frequency() == first
