@@ -65,12 +65,48 @@ def _source_hash(paths: tuple) -> str:
     return h.hexdigest()
 
 
+def _imported_lungbench_files(path: Path) -> set[Path]:
+    """The lungbench modules ``path`` imports, directly or through other lungbench modules."""
+    import ast
+
+    package = Path(__file__).parent
+    seen, todo = set(), [path]
+    while todo:
+        current = todo.pop()
+        for node in ast.walk(ast.parse(current.read_text())):
+            names = []
+            if isinstance(node, ast.ImportFrom):
+                if node.level:  # relative: from .x import y / from . import x
+                    base = current.parent
+                    for _ in range(node.level - 1):
+                        base = base.parent
+                    parts = (node.module or "").split(".") if node.module else []
+                    names = [base.joinpath(*parts, a.name) for a in node.names] + [base.joinpath(*parts)]
+                elif node.module and node.module.split(".")[0] == "lungbench":
+                    parts = node.module.split(".")[1:]
+                    names = [package.joinpath(*parts, a.name) for a in node.names] + [package.joinpath(*parts)]
+            elif isinstance(node, ast.Import):
+                names = [package.joinpath(*a.name.split(".")[1:]) for a in node.names
+                         if a.name.split(".")[0] == "lungbench"]
+            for name in names:
+                for f in (name.with_suffix(".py"), name / "__init__.py"):
+                    if f.is_file() and package in f.resolve().parents and f not in seen:
+                        seen.add(f)
+                        todo.append(f)
+    return seen
+
+
 def code_hash(method_cls) -> str:
+    """The hash of the source a run of ``method_cls`` depends on: the core, the method's file and
+    every lungbench module it imports (directly or not), so editing any of them invalidates the
+    cached runs."""
     here = Path(__file__).parent
-    files = [here / f"{m}.py" for m in _CORE]
-    files += sorted((here / "kernels").glob("*.py"))
-    files.append(Path(inspect.getsourcefile(method_cls)))
-    return _source_hash(tuple(str(f) for f in files))
+    method_file = Path(inspect.getsourcefile(method_cls))
+    files = {here / f"{m}.py" for m in _CORE} | set((here / "kernels").glob("*.py"))
+    for f in [*files, method_file]:
+        files |= _imported_lungbench_files(f)
+    ordered = sorted(str(f) for f in files) + [str(method_file)]
+    return _source_hash(tuple(ordered))
 
 
 def run_key(spec: RunSpec, capture_fields: bool = False) -> str:

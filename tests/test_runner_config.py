@@ -70,3 +70,20 @@ def test_every_subpackage_is_packaged():
     found = {".".join(p.parent.relative_to(root).parts) for p in (root / "lungbench").rglob("__init__.py")}
     assert found <= packaged, found - packaged
     assert set(cfg["package-dir"].values()) >= {"methods", "experiments", "configs"}
+
+
+def test_the_cache_key_covers_every_module_a_method_imports():
+    """Editing lungbench/springs.py must invalidate cached mass_spring runs (it did not, once)."""
+    import inspect
+    from pathlib import Path
+
+    from lungbench import registry
+    from lungbench.runner import _imported_lungbench_files
+
+    def deps(name):
+        return {p.name for p in _imported_lungbench_files(Path(inspect.getsourcefile(registry.get(name))))}
+
+    assert {"springs.py", "anatomy.py", "geometry.py"} <= deps("mass_spring")
+    assert {"splines.py", "linear_motion.py"} <= deps("nurbs")
+    assert {"elasticity.py", "native.py"} <= deps("fem")  # native.py through elasticity's lazy import
+    assert {"southwell_warp.py", "shooting.py"} <= deps("southwell")
