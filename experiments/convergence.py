@@ -65,7 +65,7 @@ def run(cfg: dict, out: Path, progress=None) -> None:
         shooting.solve_sequential(E, tol=tol, history_every=max(1, mesh.n_vertices // 4)),
         shooting.solve_parallel(E, tol=tol),
         shooting.solve_jacobi(E, tol=tol),
-        shooting.solve_cg(E, S, A, tol=tol),
+        shooting.solve_cg(E, S, A, tol=tol, history=True),
         direct,
     ]
     summary, history = [], []

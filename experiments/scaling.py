@@ -124,7 +124,7 @@ def _solve_rows(cfg, progress, out: Path) -> list[dict]:
         for where, solver in [(gpu, "jacobi"), (gpu, "parallel"), (gpu, "cg"), ("host", "cg")]:
             key = (where, solver)
             row = {"n_vertices": mesh.n_vertices, "rho": rho, "one_minus_rho": 1 - rho, "device": where, "solver": solver,
-                   "physical_rho": rho == physical}
+                   "physical_rho": rho == physical, "timed": "solve only"}
             if key in last:  # iterations grow like 1/(1-ρ) (jacobi, parallel) or 1/√(1-ρ) (cg)
                 seconds, gap = last[key]
                 predicted[key] = seconds * (gap / (1.0 - rho)) ** (0.5 if solver == "cg" else 1.0)
@@ -316,7 +316,9 @@ def _solve_section(solve, figures: Path, card: str) -> list[str]:
                       f"{q.iterations / j.iterations:.0f}× its rounds; on the GPU each round is two launches over "
                       "every vertex, so rounds, not work, set the time.", ""]
         host = s[(s.device == "host") & (s.status == "ok")]
-        if len(host):
+        if "timed" in s:
+            lines += ["Every time is the solve alone: systems are built (and uploaded) before the timers start.", ""]
+        elif len(host):  # rows of a run before the timers were made alike
             lines += ["The host CG time includes building the symmetrized system and, every iteration, the "
                       "shooting residual kept for the convergence history; the GPU timers start after the "
                       "system is on the device.", ""]

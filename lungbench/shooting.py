@@ -148,17 +148,21 @@ def solve_direct(E: sp.csr_matrix, force: float = 1.0, strain=None, adjacency=No
     return ShotResult(shot, "direct", 1, int(E.nnz), _residual(E, shot, force), time.perf_counter() - t0)
 
 
-def solve_cg(E: sp.csr_matrix, strain, adjacency, force: float = 1.0, tol: float = 1e-8) -> ShotResult:
+def solve_cg(E: sp.csr_matrix, strain, adjacency, force: float = 1.0, tol: float = 1e-8,
+             history: bool = False) -> ShotResult:
     """Conjugate gradients on the symmetrized system (normalized reading only).
 
     Its iteration count grows like ``1/√(1-ρ)`` where Jacobi's grows like ``1/(1-ρ)``: the
     better solver as ρ → 1. Stops when the shooting residual (max unshot / f) is below tol.
+    ``seconds`` is the solve: the symmetrized system is built before the timer starts (as the
+    Warp CG's is uploaded before its timer). ``history=True`` records the shooting residual of
+    every iterate (one more matrix product an iteration, inside the timer).
     """
-    t0 = time.perf_counter()
     K, t = symmetrized_system(E, strain, adjacency)
+    t0 = time.perf_counter()
     n = E.shape[0]
     f = np.full(n, float(force))
-    history = [(0, 1.0)]
+    record, residuals = history, [(0, 1.0)]
     iterations = 0
     x = np.zeros(n)
     rtol = tol
@@ -166,7 +170,8 @@ def solve_cg(E: sp.csr_matrix, strain, adjacency, force: float = 1.0, tol: float
         def callback(xk):
             nonlocal iterations
             iterations += 1
-            history.append((iterations * int(K.nnz), _residual(E, t * xk, force)))
+            if record:
+                residuals.append((iterations * int(K.nnz), _residual(E, t * xk, force)))
         x, info = spla.cg(K, f / t, x0=x, rtol=rtol, atol=0.0, maxiter=100_000, callback=callback)
         if info < 0:
             raise NumericalFailure(f"cg broke down (info={info})")
@@ -177,7 +182,8 @@ def solve_cg(E: sp.csr_matrix, strain, adjacency, force: float = 1.0, tol: float
     residual = _residual(E, shot, force)
     if residual > tol:
         raise NumericalFailure(f"cg did not reach tol={tol} (residual {residual:.2e})")
-    return ShotResult(shot, "cg", iterations, iterations * int(K.nnz), residual, time.perf_counter() - t0, history)
+    seconds = time.perf_counter() - t0
+    return ShotResult(shot, "cg", iterations, iterations * int(K.nnz), residual, seconds, residuals if record else [])
 
 
 def solve_parallel(E: sp.csr_matrix, force: float = 1.0, tol: float = 1e-8, max_rounds: int = 10_000_000) -> ShotResult:

@@ -81,3 +81,12 @@ def test_stationary_limit_as_rho_to_one():
 
 def test_physical_rho():
     assert shooting.physical_rho(1.0, 10.0) == pytest.approx(0.99)
+
+
+def test_cg_history_is_optional_and_leaves_the_solve_alone():
+    mesh, S, E = _system("phantom:1000", "upright", rho=0.99)
+    plain = shooting.solve_cg(E, S, mesh.adjacency, tol=1e-8)
+    traced = shooting.solve_cg(E, S, mesh.adjacency, tol=1e-8, history=True)
+    assert plain.history == [] and np.array_equal(plain.shot, traced.shot)
+    assert plain.iterations == traced.iterations == len(traced.history) - 1
+    assert traced.history[0] == (0, 1.0) and traced.history[-1][1] <= 1e-8
