@@ -58,6 +58,11 @@ The counted substep (:func:`lungbench.numerics.springs.substep_for_counting`) ho
 terms that execute: no spring-damping terms when ``spring_damping = 0``, no viscous term when
 ``damping = 0``. ``implicit``: backward Euler (Baraff–Witkin) with ``substeps``
 steps a frame (1 when 0), ``linear_solver`` direct (SuperLU) or cg (pyamg-preconditioned).
+
+**Backends.** ``backend = warp`` (explicit only) runs a frame's substeps on ``device`` (``cpu``
+or ``cuda:0``) as fused Warp kernels, the pressure controller included, one CUDA graph a frame
+(:mod:`lungbench.numerics.kernels.springs_warp`); the blow-up check then runs once at the end of
+each frame instead of every 64 substeps. The loaded-state step estimate stays on the host.
 """
 from __future__ import annotations
 
@@ -68,6 +73,7 @@ import scipy.sparse.linalg as spla
 
 from lungbench.core.errors import NumericalFailure, SkipRun, Unstable, UserError
 from lungbench.geometry.anatomy import hilum_vertices
+from lungbench.contract.backends import BACKENDS, DEVICES, device_skip, validate_backend
 from lungbench.contract.method import Method
 from lungbench.contract.registry import register
 from lungbench.physiology.schedules import ML
@@ -107,6 +113,8 @@ class MassSpringMethod(Method):
         "linear_solver": list(LINEAR_SOLVERS),
         "max_substeps": [20000],
         "structure": ["tets", "surface"],
+        "backend": list(BACKENDS),
+        "device": list(DEVICES),
     }
 
     def validate(self):
@@ -119,6 +127,13 @@ class MassSpringMethod(Method):
                 raise UserError(f"mass_spring: {key} must be >= 0; got {p[key]}")
         if p["substeps"] < 0 or p["max_substeps"] < 1:
             raise UserError("mass_spring: substeps must be >= 0 (0: derived from dt) and max_substeps >= 1")
+        validate_backend("mass_spring", p)
+        if p["backend"] == "warp" and p["integrator"] != "explicit":
+            raise UserError("mass_spring: backend=warp runs the explicit integrator; use integrator=explicit "
+                            "or backend=numpy")
+
+    def skip(self, mesh, scenario):
+        return device_skip(self.params)
 
     # ---- set-up -----------------------------------------------------------------------------------
     def build(self, mesh, scenario) -> MassSpring:
@@ -212,6 +227,11 @@ class MassSpringMethod(Method):
         self.omega_loaded_max = self.omega_max
         self.frame_substeps_max = substeps
         self.retries = 0
+        self.device_system = None
+        if p["backend"] == "warp":
+            from lungbench.numerics.kernels.springs_warp import DeviceSprings
+
+            self.device_system = DeviceSprings(self.system, p["device"])
 
     # ---- frames -------------------------------------------------------------------------------------
     def _pressure(self, target: float, reached: float, volume: float, dt: float) -> float:
@@ -298,6 +318,9 @@ class MassSpringMethod(Method):
         energy_limit = 1e3 * excursion**2 / self.compliance  # 1000× the work of inflating by the excursion
         start = self._previous_target
         implicit = self.params["integrator"] == "implicit"
+        if self.device_system is not None:
+            self._advance_on_device(start, target_volume, substeps, dt, excursion, energy_limit)
+            return
         with np.errstate(all="ignore"):
             for k in range(substeps):
                 target = start + (k + 1) / substeps * (target_volume - start)
@@ -316,6 +339,18 @@ class MassSpringMethod(Method):
                         self.blowup_frame = self.frames_done
                         raise Unstable(f"{reason} after {self.substeps_done + k + 1} substeps "
                                        f"(dt={dt:.3g} s, dt_stable={self.dt_stable:.3g} s)")
+
+    def _advance_on_device(self, start, target_volume, substeps, dt, excursion, energy_limit):
+        """:meth:`_advance` as one device frame (one CUDA graph), checked for a blow-up at its end."""
+        self._p_integral, self._last_pressure = self.device_system.advance(
+            start, target_volume, substeps, self._p_integral, rest_volume=self.rest_volume,
+            compliance=self.compliance, dt=dt, tau_i=TAU_I, omega_b=self.breathing_omega)
+        with np.errstate(all="ignore"):
+            reason = check_state(self.system, 20 * excursion, energy_limit)
+        if reason:
+            self.blowup_frame = self.frames_done
+            raise Unstable(f"{reason} within frame {self.frames_done} ({substeps} substeps on {self.params['device']}, "
+                           f"dt={dt:.3g} s, dt_stable={self.dt_stable:.3g} s)")
 
     # ---- reporting ----------------------------------------------------------------------------------
     def stats(self):

@@ -42,6 +42,7 @@ from lungbench.numerics import shooting
 from lungbench.core.errors import UserError
 from lungbench.numerics.linear_motion import LinearMotion, precombined_update
 from lungbench.contract.method import Method
+from lungbench.contract.backends import BACKENDS, DEVICES, device_skip, validate_backend
 from lungbench.contract.registry import register
 from lungbench.numerics.volume_control import VOLUME_CONTROLS
 
@@ -85,8 +86,8 @@ class Southwell(Method):
         "tol": [1e-6],
         "direction": list(dirs.DIRECTIONS),
         "volume_control": list(VOLUME_CONTROLS),
-        "backend": ["numpy", "warp"],
-        "device": ["cpu", "cuda:0"],
+        "backend": list(BACKENDS),
+        "device": list(DEVICES),
     }
 
     def validate(self):
@@ -105,21 +106,10 @@ class Southwell(Method):
         if p["weights"] != "uniform" and p["transfer"] == "literal":
             raise UserError(f"southwell: weights={p['weights']} needs transfer=normalized; use weights=uniform "
                             "with the literal reading")
-        if p["backend"] == "numpy" and p["device"] != "cpu":
-            raise UserError(f"southwell: device={p['device']} needs backend=warp (the numpy backend runs on the cpu)")
-        if p["backend"] == "warp" and p["device"] != "cpu" and not p["device"].startswith("cuda"):
-            raise UserError(f"southwell: unknown device {p['device']!r}; valid devices: cpu, cuda:0")
+        validate_backend("southwell", p)
 
     def skip(self, mesh, scenario):
-        if self.params["backend"] == "warp":
-            from lungbench.core.errors import SkipRun
-            from lungbench.numerics.kernels.warp_runtime import check_device
-
-            try:
-                check_device(self.params["device"])
-            except SkipRun as reason:
-                return True, str(reason)
-        return False, ""
+        return device_skip(self.params)
 
     @property
     def _on_device(self) -> bool:

@@ -26,7 +26,7 @@ def copy_vec4(src: wp.array(dtype=wp.vec4f), dst: wp.array(dtype=wp.vec4f)):
     dst[k] = src[k]
 
 
-def _median_per_frame(run_loop, device: str, frames: int, repeats: int) -> float:
+def median_seconds_per_frame(run_loop, device: str, frames: int, repeats: int) -> float:
     """Median over ``repeats`` of (time of ``run_loop()``)/frames, after one warm-up."""
     is_cuda = wp.get_device(device).is_cuda
     run_loop()
@@ -109,12 +109,12 @@ def time_update(rest: np.ndarray, shot: np.ndarray, direction: np.ndarray, devic
         "n_vertices": n,
         "frames_per_graph": frames,
         "bytes_per_frame": moved,
-        "precombined_s": _median_per_frame(_loop(device, precombined), device, frames, repeats),
-        "memcpy_same_bytes_s": _median_per_frame(_loop(device, copies), device, frames, repeats),
-        "copy_kernel_same_bytes_s": _median_per_frame(_loop(device, copy_kernels), device, frames, repeats),
+        "precombined_s": median_seconds_per_frame(_loop(device, precombined), device, frames, repeats),
+        "memcpy_same_bytes_s": median_seconds_per_frame(_loop(device, copies), device, frames, repeats),
+        "copy_kernel_same_bytes_s": median_seconds_per_frame(_loop(device, copy_kernels), device, frames, repeats),
         "paper_bytes_per_frame": paper_moved,
-        "paper_form_s": _median_per_frame(_loop(device, paper), device, frames, repeats),
-        "paper_copy_same_bytes_s": _median_per_frame(_loop(device, paper_copies), device, frames, repeats),
+        "paper_form_s": median_seconds_per_frame(_loop(device, paper), device, frames, repeats),
+        "paper_copy_same_bytes_s": median_seconds_per_frame(_loop(device, paper_copies), device, frames, repeats),
     }
 
     def interactive():

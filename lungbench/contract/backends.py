@@ -1,0 +1,28 @@
+"""The ``backend`` / ``device`` parameter pair shared by the methods with a Warp path."""
+from __future__ import annotations
+
+from lungbench.core.errors import SkipRun, UserError
+
+BACKENDS = ["numpy", "warp"]
+DEVICES = ["cpu", "cuda:0"]
+
+
+def validate_backend(method: str, params: dict) -> None:
+    """A :class:`UserError` for a device the backend cannot use, or an unknown device."""
+    if params["backend"] == "numpy" and params["device"] != "cpu":
+        raise UserError(f"{method}: device={params['device']} needs backend=warp (the numpy backend runs on the cpu)")
+    if params["backend"] == "warp" and params["device"] != "cpu" and not params["device"].startswith("cuda"):
+        raise UserError(f"{method}: unknown device {params['device']!r}; valid devices: cpu, cuda:0")
+
+
+def device_skip(params: dict) -> tuple[bool, str]:
+    """``(True, reason)`` when ``backend=warp`` names a device that is not here (CUDA on a CPU box)."""
+    if params.get("backend") != "warp":
+        return False, ""
+    from lungbench.numerics.kernels.warp_runtime import check_device
+
+    try:
+        check_device(params["device"])
+    except SkipRun as reason:
+        return True, str(reason)
+    return False, ""

@@ -1,0 +1,228 @@
+"""Warp kernels of the explicit mass-spring step: one substep is three fused launches, a frame
+of substeps one CUDA graph.
+
+Per substep (float64, as the NumPy path :meth:`lungbench.numerics.springs.MassSpring.step_explicit`):
+
+1. ``face_volumes``: each face's ``det(a, b, c)/6``, then a fixed-shape tree of chunk sums down
+   to the enclosed volume (no atomics: the same sum in the same order on every run);
+2. ``controller``: one thread, the pressure controller of ``mass_spring`` (feed-forward,
+   proportional and integral terms) from that volume; it advances the substep counter, so a
+   replayed graph needs no host input between substeps;
+3. ``vertex_step``: one thread a node gathers its springs (elastic and, when β ≠ 0, damping
+   terms) and its faces' volume gradient from per-node incidence lists (CSR: each spring is
+   evaluated from both ends, which costs twice the flops and no scatter), adds the tether and
+   the viscous term and takes the symplectic Euler step into the other buffer.
+
+A frame with an odd number of substeps ends with one copy back, so the state always ends in the
+first buffer and one captured graph serves every frame of the same substep count. The device
+:class:`DeviceSprings` is built from a :class:`~lungbench.numerics.springs.MassSpring`; on
+Warp's ``cpu`` device the same launches run without graphs (CI tests them against NumPy).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from lungbench.numerics.kernels.warp_runtime import check_device, warp
+
+wp = warp()
+
+#: terms summed by one thread of a reduction level
+CHUNK = 64
+
+# controller state, a float64 array: inputs set by the host each frame, state carried on the device
+START, TARGET, STEP, STEPS, INTEGRAL, PRESSURE, REST_VOLUME, COMPLIANCE, DT, TAU_I, OMEGA_B = range(11)
+CONTROL_SIZE = 11
+
+
+@wp.kernel
+def face_volumes(x: wp.array(dtype=wp.vec3d), faces: wp.array(dtype=wp.vec3i), out: wp.array(dtype=wp.float64)):
+    f = wp.tid()
+    t = faces[f]
+    out[f] = wp.dot(x[t[0]], wp.cross(x[t[1]], x[t[2]])) / wp.float64(6.0)
+
+
+@wp.kernel
+def chunk_sums(src: wp.array(dtype=wp.float64), n: int, out: wp.array(dtype=wp.float64)):
+    """``out[c] = Σ src[c·CHUNK : (c+1)·CHUNK]`` (the last chunk cut at ``n``), in order."""
+    c = wp.tid()
+    total = wp.float64(0.0)
+    for k in range(c * 64, wp.min(c * 64 + 64, n)):
+        total += src[k]
+    out[c] = total
+
+
+@wp.kernel
+def controller(volume: wp.array(dtype=wp.float64), state: wp.array(dtype=wp.float64)):
+    """The pressure of this substep (``MassSpringMethod._pressure``, same order of operations)."""
+    start = state[START]
+    step = state[STEP]
+    steps = state[STEPS]
+    span = state[TARGET] - start
+    target = start + (step + wp.float64(1.0)) / steps * span
+    reached = start + step / steps * span
+    C = state[COMPLIANCE]
+    dt = state[DT]
+    miss = (reached - volume[0]) / C
+    integral = state[INTEGRAL] + dt / (state[TAU_I] + dt) * miss
+    wdt = state[OMEGA_B] * dt
+    gain = wp.float64(1.0) / (wp.float64(1.0) + wdt * wdt)
+    state[INTEGRAL] = integral
+    state[PRESSURE] = (target - state[REST_VOLUME]) / C + gain * miss + integral
+    state[STEP] = step + wp.float64(1.0)
+
+
+@wp.kernel
+def vertex_step(x: wp.array(dtype=wp.vec3d), v: wp.array(dtype=wp.vec3d), rest: wp.array(dtype=wp.vec3d),
+                spring_start: wp.array(dtype=wp.int32), spring_other: wp.array(dtype=wp.int32),
+                spring_k: wp.array(dtype=wp.float64), spring_length: wp.array(dtype=wp.float64),
+                face_start: wp.array(dtype=wp.int32), face_pair: wp.array(dtype=wp.vec2i),
+                inv_mass: wp.array(dtype=wp.float64), free: wp.array(dtype=wp.float64),
+                beta: wp.float64, gamma: wp.float64, tether: wp.float64, state: wp.array(dtype=wp.float64),
+                x_out: wp.array(dtype=wp.vec3d), v_out: wp.array(dtype=wp.vec3d)):
+    i = wp.tid()
+    xi = x[i]
+    vi = v[i]
+    force = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    for e in range(spring_start[i], spring_start[i + 1]):
+        j = spring_other[e]
+        d = x[j] - xi
+        length = wp.length(d)
+        k = spring_k[e]
+        magnitude = k * (length - spring_length[e])
+        if beta != wp.float64(0.0):
+            magnitude = magnitude + beta * k * wp.dot(v[j] - vi, d) / length
+        force += (magnitude / length) * d
+    gradient = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    for c in range(face_start[i], face_start[i + 1]):
+        pair = face_pair[c]
+        gradient += wp.cross(x[pair[0]], x[pair[1]])
+    force += (state[PRESSURE] / wp.float64(6.0)) * gradient
+    if tether != wp.float64(0.0):
+        force -= tether * (xi - rest[i])
+    dt = state[DT]
+    accel = force * inv_mass[i] - gamma * vi
+    v_new = (vi + dt * accel) * free[i]
+    v_out[i] = v_new
+    x_out[i] = xi + dt * v_new
+
+
+def incidence(n: int, owners: np.ndarray, payload: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """CSR of ``payload`` rows grouped by ``owners`` (stable: the input order within a node)."""
+    order = np.argsort(owners, kind="stable")
+    starts = np.zeros(n + 1, dtype=np.int32)
+    starts[1:] = np.cumsum(np.bincount(owners, minlength=n))
+    return starts, [np.ascontiguousarray(p[order]) for p in payload]
+
+
+class DeviceSprings:
+    """A :class:`~lungbench.numerics.springs.MassSpring` on a Warp device, stepped a frame at a time."""
+
+    def __init__(self, system, device: str):
+        self.device = device = check_device(device)
+        self.system = system
+        n = system.n
+        ends = np.concatenate([system.i, system.j])
+        others = np.concatenate([system.j, system.i])
+        k2 = np.concatenate([system.k, system.k])
+        L2 = np.concatenate([system.rest_length, system.rest_length])
+        self._spring_start, (other, k, L0) = incidence(n, ends, [others, k2, L2])
+        F = system.faces if system.faces is not None else np.zeros((0, 3), np.int64)
+        corner_owner = F.T.reshape(-1)  # corner c of face f: grad += cross(next, after next)
+        pairs = np.concatenate([F[:, [1, 2]], F[:, [2, 0]], F[:, [0, 1]]])
+        self._face_start, (pair,) = incidence(n, corner_owner, [pairs])
+
+        def up(a, dtype):
+            return wp.array(a, dtype=dtype, device=device)
+
+        self.rest = up(system.rest, wp.vec3d)
+        self.x = [up(system.x, wp.vec3d), up(system.x, wp.vec3d)]
+        self.v = [up(system.v, wp.vec3d), up(system.v, wp.vec3d)]
+        self.spring_start, self.spring_other = up(self._spring_start, wp.int32), up(other.astype(np.int32), wp.int32)
+        self.spring_k, self.spring_length = up(k, wp.float64), up(L0, wp.float64)
+        self.face_start, self.face_pair = up(self._face_start, wp.int32), up(pair.astype(np.int32), wp.vec2i)
+        self.faces = up(F.astype(np.int32), wp.vec3i)
+        self.inv_mass, self.free = up(system.inv_mass, wp.float64), up(system.free, wp.float64)
+        self.state = wp.zeros(CONTROL_SIZE, dtype=wp.float64, device=device)
+        # the reduction tree: faces -> chunks -> ... -> 1
+        sizes = [len(F)]
+        while sizes[-1] > 1:
+            sizes.append(-(-sizes[-1] // CHUNK))
+        self.levels = [wp.zeros(max(s, 1), dtype=wp.float64, device=device) for s in sizes]
+        self._sizes = sizes
+        self._graphs: dict[int, object] = {}
+        self.n = n
+
+    @property
+    def is_cuda(self) -> bool:
+        return wp.get_device(self.device).is_cuda
+
+    def _substep(self, source: int) -> None:
+        s, dev = self.system, self.device
+        target = 1 - source
+        if self._sizes[0]:
+            wp.launch(face_volumes, dim=self._sizes[0], inputs=[self.x[source], self.faces, self.levels[0]], device=dev)
+            for level in range(1, len(self._sizes)):
+                wp.launch(chunk_sums, dim=self._sizes[level], inputs=[self.levels[level - 1], self._sizes[level - 1],
+                                                                      self.levels[level]], device=dev)
+        wp.launch(controller, dim=1, inputs=[self.levels[-1], self.state], device=dev)
+        wp.launch(vertex_step, dim=self.n,
+                  inputs=[self.x[source], self.v[source], self.rest, self.spring_start, self.spring_other, self.spring_k,
+                          self.spring_length, self.face_start, self.face_pair, self.inv_mass, self.free,
+                          wp.float64(s.beta), wp.float64(s.gamma), wp.float64(s.tether), self.state,
+                          self.x[target], self.v[target]], device=dev)
+
+    def _frame_body(self, substeps: int) -> None:
+        for k in range(substeps):
+            self._substep(k % 2)
+        if substeps % 2:  # end in buffer 0
+            wp.copy(self.x[0], self.x[1])
+            wp.copy(self.v[0], self.v[1])
+
+    def launch_frame(self, substeps: int) -> None:
+        """``substeps`` substeps from buffer 0 back into it: one graph replay on CUDA."""
+        if not self.is_cuda:
+            self._frame_body(substeps)
+            return
+        if substeps not in self._graphs:
+            wp.load_module(device=self.device)
+            with wp.ScopedCapture(device=self.device) as capture:
+                self._frame_body(substeps)
+            self._graphs[substeps] = capture.graph
+        wp.capture_launch(self._graphs[substeps])
+
+    def set_controller(self, start: float, target: float, substeps: int, integral: float, rest_volume: float,
+                       compliance: float, dt: float, tau_i: float, omega_b: float) -> None:
+        values = np.zeros(CONTROL_SIZE)
+        values[[START, TARGET, STEP, STEPS, INTEGRAL, REST_VOLUME, COMPLIANCE, DT, TAU_I, OMEGA_B]] = (
+            start, target, 0.0, substeps, integral, rest_volume, compliance, dt, tau_i, omega_b)
+        self.state.assign(values)
+
+    def upload(self) -> None:
+        self.x[0].assign(self.system.x)
+        self.v[0].assign(self.system.v)
+
+    def download(self) -> tuple[float, float]:
+        """Positions and velocities into the host system; returns ``(integral, last pressure)``."""
+        self.system.x[...] = self.x[0].numpy()
+        self.system.v[...] = self.v[0].numpy()
+        state = self.state.numpy()
+        return float(state[INTEGRAL]), float(state[PRESSURE])
+
+    def advance(self, start: float, target: float, substeps: int, integral: float, **controller) -> tuple[float, float]:
+        """One frame of ``substeps`` from the host state, back into it (see :meth:`download`)."""
+        self.set_controller(start, target, substeps, integral, **controller)
+        self.upload()
+        self.launch_frame(substeps)
+        return self.download()
+
+    def seconds_per_substep(self, substeps: int = 100, repeats: int = 5) -> float:
+        """Median device time of one substep in a graph of ``substeps`` (CUDA events; wall time
+        on the cpu device). The state is restored afterwards."""
+        from lungbench.numerics.kernels.device_timing import median_seconds_per_frame
+
+        saved = (self.x[0].numpy().copy(), self.v[0].numpy().copy(), self.state.numpy().copy())  # numpy() may be a view
+        seconds = median_seconds_per_frame(lambda: self.launch_frame(substeps), self.device, substeps, repeats)
+        self.x[0].assign(saved[0])
+        self.v[0].assign(saved[1])
+        self.state.assign(saved[2])
+        return seconds
