@@ -30,6 +30,11 @@ In both, the *displacement* of the spline is applied to the rest vertices,
 Motion is linear in the one scalar s, so the volume control is the shared exact cubic
 (:class:`lungbench.numerics.linear_motion.LinearMotion`). ``rational = True`` stores the spline as NURBS
 (unit weights: the same shape, the rational cost) for the evaluator and the op counts.
+
+``backend = warp`` (``representation = volume``): every frame evaluates the lattice at every
+vertex on ``device`` from the vertices' parameters, ``x⁰ + B·(s·D)`` with the basis computed in
+the kernel (:mod:`lungbench.numerics.kernels.splines_warp`), float32; the host path applies the
+precomputed ``B·D`` instead (the same positions, to float32 rounding).
 """
 from __future__ import annotations
 
@@ -39,6 +44,7 @@ import scipy.sparse.linalg as spla
 
 from lungbench.core.errors import UserError
 from lungbench.numerics.linear_motion import LinearMotion
+from lungbench.contract.backends import BACKENDS, DEVICES, device_skip, validate_backend
 from lungbench.contract.method import Method
 from lungbench.physiology.scenario import point_compliance
 from lungbench.contract.registry import register
@@ -114,6 +120,8 @@ class Nurbs(Method):
         "rational": [False, True],
         "volume_control": list(VOLUME_CONTROLS),
         "control_compliance": ["support", "point"],
+        "backend": list(BACKENDS),
+        "device": list(DEVICES),
     }
 
     def validate(self):
@@ -122,8 +130,15 @@ class Nurbs(Method):
             raise UserError(f"nurbs: degree must be 2 or 3; got {p['degree']}")
         if p["grid"] < p["degree"] + 1:
             raise UserError(f"nurbs: grid must be >= degree + 1 = {p['degree'] + 1} control points; got {p['grid']}")
+        validate_backend("nurbs", p)
+        if p["backend"] == "warp" and (p["representation"] != "volume" or p["rational"]):
+            raise UserError("nurbs: backend=warp evaluates the non-rational volume lattice; use representation=volume "
+                            "and rational=false, or backend=numpy")
 
     def skip(self, mesh, scenario):
+        skip, reason = device_skip(self.params)
+        if skip:
+            return skip, reason
         if self.params["representation"] == "surface":
             for label in range(mesh.n_components):
                 lung = mesh.component_submesh(label)
@@ -154,6 +169,12 @@ class Nurbs(Method):
             self.patches.append(patch)
         self.motion = LinearMotion.for_mesh(mesh, velocity, p["volume_control"], scenario)
         self.n_vertices = mesh.n_vertices
+        self.lattice = None
+        if p["backend"] == "warp":
+            from lungbench.numerics.kernels.splines_warp import DeviceLattice
+
+            self.lattice = DeviceLattice(mesh.vertices, self.patches, p["device"])
+            self._rest = mesh.vertices
 
     def _control_motion(self, mesh, scenario, patch, label, points) -> np.ndarray:
         P = patch.control
@@ -182,7 +203,16 @@ class Nurbs(Method):
         return np.where(seen, weighted / np.where(seen, support, 1.0), at_point)
 
     def frame(self, target_volume):
-        return self.motion.frame(target_volume)
+        if self.lattice is None:
+            return self.motion.frame(target_volume)
+        # on the device: the lattice evaluated at every vertex, its control points moved by s
+        if self.motion.components is not None:
+            s = self.motion.lung_scalars(target_volume)
+        else:
+            s = np.array([self.motion.control.solve(target_volume)])
+        if np.all(s == 0.0):
+            return self._rest  # the rest mesh, exactly
+        return self.lattice.positions(np.stack([s_l * q.motion for s_l, q in zip(s, self.patches)]))
 
     def stats(self):
         patch = self.patches[0]

@@ -47,7 +47,7 @@ def median_seconds_per_frame(run_loop, device: str, frames: int, repeats: int) -
     return float(np.median(samples)) / frames
 
 
-def _loop(device: str, body):
+def replayable(device: str, body):
     """``body()`` as a replayable graph on CUDA, or as a plain call on the cpu."""
     if not wp.get_device(device).is_cuda:
         return body
@@ -109,12 +109,12 @@ def time_update(rest: np.ndarray, shot: np.ndarray, direction: np.ndarray, devic
         "n_vertices": n,
         "frames_per_graph": frames,
         "bytes_per_frame": moved,
-        "precombined_s": median_seconds_per_frame(_loop(device, precombined), device, frames, repeats),
-        "memcpy_same_bytes_s": median_seconds_per_frame(_loop(device, copies), device, frames, repeats),
-        "copy_kernel_same_bytes_s": median_seconds_per_frame(_loop(device, copy_kernels), device, frames, repeats),
+        "precombined_s": median_seconds_per_frame(replayable(device, precombined), device, frames, repeats),
+        "memcpy_same_bytes_s": median_seconds_per_frame(replayable(device, copies), device, frames, repeats),
+        "copy_kernel_same_bytes_s": median_seconds_per_frame(replayable(device, copy_kernels), device, frames, repeats),
         "paper_bytes_per_frame": paper_moved,
-        "paper_form_s": median_seconds_per_frame(_loop(device, paper), device, frames, repeats),
-        "paper_copy_same_bytes_s": median_seconds_per_frame(_loop(device, paper_copies), device, frames, repeats),
+        "paper_form_s": median_seconds_per_frame(replayable(device, paper), device, frames, repeats),
+        "paper_copy_same_bytes_s": median_seconds_per_frame(replayable(device, paper_copies), device, frames, repeats),
     }
 
     def interactive():

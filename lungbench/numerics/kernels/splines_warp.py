@@ -1,0 +1,119 @@
+"""Warp kernel of the ``nurbs`` per-frame evaluation: the free-form-deformation lattice evaluated
+at every vertex from its fixed parameters, ``x = x⁰ + Σ_k B_k(u, v, w)·ΔP_k``.
+
+The basis is not stored (``(p+1)³`` = 64 values and indices a vertex at degree 3, 768 bytes):
+each thread reads its vertex's three float32 knot parameters and its lung's index, computes the
+``p + 1`` non-zero B-spline values per direction on the fly (Cox–de Boor on the clamped uniform
+knot vector of :class:`lungbench.numerics.splines.Direction`) and sums the tensor product over
+the lung's control displacements, which stay in cache. Bytes a vertex: 12 (rest) + 12
+(parameters) + 1 (lung) read, 12 written — about the ``southwell`` update's 36; the arithmetic is
+``3(p+1)² + (p+1)³·4`` flops more. Runs on Warp's ``cpu`` device (CI) and on ``cuda``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from lungbench.numerics.kernels.warp_runtime import check_device, warp
+
+wp = warp()
+
+
+@wp.func
+def clamped_knot(k: int, degree: int, intervals: int):
+    """Knot ``k`` of the clamped uniform vector on [0, 1] (``degree`` repeated ends)."""
+    return wp.clamp(float(k - degree) / float(intervals), 0.0, 1.0)
+
+
+@wp.func
+def basis_values(u: float, degree: int, intervals: int):
+    """``(span, N)``: the first control index and the ``degree + 1`` non-zero basis values at u."""
+    span = wp.clamp(int(u * float(intervals)), 0, intervals - 1)
+    knot = span + degree  # the knot interval [t[knot], t[knot + 1])
+    N = wp.vec4(1.0, 0.0, 0.0, 0.0)
+    left = wp.vec4(0.0, 0.0, 0.0, 0.0)
+    right = wp.vec4(0.0, 0.0, 0.0, 0.0)
+    for r in range(1, degree + 1):
+        left[r] = u - clamped_knot(knot + 1 - r, degree, intervals)
+        right[r] = clamped_knot(knot + r, degree, intervals) - u
+        saved = float(0.0)
+        for q in range(r):
+            temp = N[q] / (right[q + 1] + left[r - q])
+            N[q] = saved + right[q + 1] * temp
+            saved = left[r - q] * temp
+        N[r] = saved
+    return span, N
+
+
+@wp.kernel
+def ffd_update(rest: wp.array(dtype=wp.vec3f), params: wp.array(dtype=wp.vec3f), lung: wp.array(dtype=wp.uint8),
+               displacement: wp.array2d(dtype=wp.vec3f), n: int, degree: int, out: wp.array(dtype=wp.vec3f)):
+    """``out[i] = rest[i] + Σ B(params[i])·displacement[lung[i]]`` (``n`` control points a direction)."""
+    i = wp.tid()
+    u = params[i]
+    patch = int(lung[i])
+    intervals = n - degree
+    su, Nu = basis_values(u[0], degree, intervals)
+    sv, Nv = basis_values(u[1], degree, intervals)
+    sw, Nw = basis_values(u[2], degree, intervals)
+    total = wp.vec3f(0.0, 0.0, 0.0)
+    for a in range(degree + 1):
+        for b in range(degree + 1):
+            weight_ab = Nu[a] * Nv[b]
+            row = ((su + a) * n + (sv + b)) * n + sw
+            for c in range(degree + 1):
+                total += (weight_ab * Nw[c]) * displacement[patch, row + c]
+    out[i] = rest[i] + total
+
+
+class DeviceLattice:
+    """The ``nurbs`` volume lattices of a mesh on a Warp device (one lattice a lung)."""
+
+    def __init__(self, rest: np.ndarray, patches, device: str):
+        self.device = device = check_device(device)
+        directions = patches[0].directions
+        if any(d.periodic or d.n != directions[0].n or d.degree != directions[0].degree for d in directions) or \
+                directions[0].degree > 3 or len(directions) != 3:
+            raise ValueError("the Warp lattice evaluates clamped trivariate lattices of one size and degree <= 3")
+        if len(patches) > 255:
+            raise ValueError("at most 255 lungs")
+        n_vertices = len(rest)
+        params = np.zeros((n_vertices, 3), np.float32)
+        lung = np.zeros(n_vertices, np.uint8)
+        for label, patch in enumerate(patches):
+            lo = np.array([d.domain[0] for d in patch.directions])
+            hi = np.array([d.domain[1] for d in patch.directions])
+            params[patch.indices] = (patch.params - lo) / (hi - lo)  # fractions of [0, 1]: the kernel's knots
+            lung[patch.indices] = label
+        self.n, self.degree = directions[0].n, directions[0].degree
+        self.n_control = len(patches[0].control)
+        self.n_vertices = n_vertices
+        self.rest = wp.array(np.asarray(rest, np.float32), dtype=wp.vec3f, device=device)
+        self.params = wp.array(params, dtype=wp.vec3f, device=device)
+        self.lung = wp.array(lung, dtype=wp.uint8, device=device)
+        self.displacement = wp.zeros((len(patches), self.n_control), dtype=wp.vec3f, device=device)
+        self.out = wp.empty_like(self.rest)
+
+    @property
+    def bytes_per_frame(self) -> int:
+        return self.n_vertices * (12 + 12 + 1 + 12)
+
+    def launch(self) -> None:
+        wp.launch(ffd_update, dim=self.n_vertices, inputs=[self.rest, self.params, self.lung, self.displacement, self.n,
+                                                            self.degree, self.out], device=self.device)
+
+    def positions(self, displacement: np.ndarray) -> np.ndarray:
+        """``(n_vertices, 3)`` float32 positions for control displacements ``(lungs, n_control, 3)``."""
+        self.displacement.assign(np.asarray(displacement, np.float32))
+        self.launch()
+        return self.out.numpy()
+
+    def seconds_per_frame(self, frames: int = 100, repeats: int = 20) -> float:
+        """Median device time of one evaluation, a graph of ``frames`` launches (CUDA events)."""
+        from lungbench.numerics.kernels.device_timing import median_seconds_per_frame, replayable
+
+        def body():
+            for _ in range(frames):
+                self.launch()
+
+        wp.load_module(device=self.device)
+        return median_seconds_per_frame(replayable(self.device, body), self.device, frames, repeats)

@@ -1,0 +1,58 @@
+"""The Warp evaluation of the ``nurbs`` lattice (basis computed in the kernel) against the
+sparse NumPy basis, on every available device (``cpu`` always)."""
+import numpy as np
+import pytest
+
+from lungbench.contract import registry
+from lungbench.core.errors import UserError
+from lungbench.physiology import scenarios
+from lungbench.numerics.kernels.splines_warp import DeviceLattice
+from lungbench.numerics.kernels.warp_runtime import warp
+from lungbench.numerics.splines import evaluate
+
+wp = warp()
+DEVICES = (["cpu"] if wp.is_cpu_available() else []) + (["cuda:0"] if wp.is_cuda_available() else [])
+F32 = 2e-6  # float32, relative to the lung's size
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("degree,grid", [(3, 8), (2, 5)])
+def test_random_control_motion_matches_the_sparse_basis(phantom, device, degree, grid):
+    mesh = phantom("anatomical-pair:1000")
+    m = registry.create("nurbs", degree=degree, grid=grid)
+    m.prepare(mesh, scenarios.get("upright"))
+    lattice = DeviceLattice(mesh.vertices, m.patches, device)
+    rng = np.random.default_rng(3)
+    D = rng.normal(scale=5.0, size=(len(m.patches), lattice.n_control, 3))
+    expected = mesh.vertices.copy()
+    for patch, d in zip(m.patches, D):
+        expected[patch.indices] += evaluate(patch.basis, d)
+    got = lattice.positions(D)
+    size = np.ptp(mesh.vertices, axis=0).max()
+    assert np.abs(got - expected).max() < F32 * size * 10
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_method_backends_agree_frame_by_frame(phantom, device):
+    mesh = phantom("anatomical-pair:1000")
+    runs = [registry.create("nurbs", backend=b, device=d) for b, d in (("numpy", "cpu"), ("warp", device))]
+    for r in runs:
+        r.prepare(mesh, scenarios.get("upright"))
+    size = np.ptp(mesh.vertices, axis=0).max()
+    for target in mesh.volume + np.array([0.0, 100e3, 400e3]):
+        a, b = (r.frame(target) for r in runs)
+        assert np.abs(a - b).max() < F32 * size * 10
+    assert np.array_equal(runs[1].frame(mesh.volume), mesh.vertices)  # the rest mesh, exactly
+
+
+def test_warp_needs_the_volume_lattice():
+    with pytest.raises(UserError, match="representation=volume"):
+        registry.create("nurbs", backend="warp", representation="surface")
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_frame_timing_runs(phantom, device):
+    mesh = phantom("phantom:255")
+    m = registry.create("nurbs")
+    m.prepare(mesh, scenarios.get("upright"))
+    assert DeviceLattice(mesh.vertices, m.patches, device).seconds_per_frame(frames=3, repeats=2) > 0
