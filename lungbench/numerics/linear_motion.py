@@ -1,5 +1,8 @@
 """Motion linear in one scalar, ``x(s) = x0 + s·w``, with its volume control and a fast
 NumPy per-frame update. Shared by every method whose breathing is one scalar times a field.
+
+From ``COMPILED_MIN_VERTICES`` vertices the update is a Warp ``cpu`` loop
+(:mod:`lungbench.numerics.kernels.host_update`: one pass over memory, the same bits as NumPy).
 """
 from __future__ import annotations
 
@@ -9,6 +12,8 @@ from lungbench.numerics.volume_control import CubicVolumeControl
 
 #: vertices per block of the NumPy update: three float64 (n, 3) blocks stay in a 1 MiB L2
 BLOCK = 8192
+#: from this many vertices the host update is a compiled Warp ``cpu`` loop (below, launch overhead)
+COMPILED_MIN_VERTICES = 65_536
 
 
 def precombined_update(rest: np.ndarray, velocity: np.ndarray, s: float) -> np.ndarray:
@@ -43,6 +48,7 @@ class LinearMotion:
         self.control = CubicVolumeControl(self.rest, self.velocity, faces, volume_control)
         self._out = np.empty_like(self.rest)
         self.components = None
+        self._compiled = None
         if components is not None and int(np.max(components)) > 0:
             self.components = np.asarray(components)
             lungs = range(int(self.components.max()) + 1)
@@ -50,6 +56,12 @@ class LinearMotion:
             self.lung_controls = [CubicVolumeControl(self.rest, self.velocity, np.asarray(faces)[face_lung == c],
                                                      volume_control) for c in lungs]
             self.shares = tuple(shares)
+        if len(self.rest) >= COMPILED_MIN_VERTICES and int(np.max(self.components if self.components is not None
+                                                                 else [0])) < 255:
+            from lungbench.numerics.kernels import host_update
+
+            if host_update.available():
+                self._compiled = host_update.HostUpdate(self.rest, self.velocity, self._out, self.components)
 
     @classmethod
     def for_mesh(cls, mesh, velocity, volume_control: str, scenario=None) -> "LinearMotion":
@@ -64,6 +76,8 @@ class LinearMotion:
         if s == 0.0:
             self._out[...] = self.rest  # the rest mesh, exactly
             return self._out
+        if self._compiled is not None:
+            return self._compiled(s)
         return blocked_update(self.rest, self.velocity, s, self._out)
 
     def lung_scalars(self, target_volume: float) -> np.ndarray:
@@ -79,6 +93,8 @@ class LinearMotion:
         if np.all(s == 0.0):
             self._out[...] = self.rest
             return self._out
+        if self._compiled is not None:
+            return self._compiled(s)
         np.multiply(self.velocity, s[self.components][:, None], out=self._out)
         self._out += self.rest
         return self._out
