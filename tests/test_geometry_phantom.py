@@ -106,3 +106,36 @@ def test_edges_are_the_sorted_unique_undirected_pairs():
     pairs = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
     assert np.array_equal(mesh.edges, np.unique(pairs, axis=0))
     assert len(mesh.edges) == 3 * len(F) // 2  # closed surface: every edge in two faces
+
+
+def test_banded_hull_is_the_global_hull(monkeypatch):
+    """The parallel height-band hull (used for large phantoms) gives qhull's faces of the whole sphere."""
+    from scipy.spatial import ConvexHull
+
+    from lungbench.geometry import phantom as ph
+
+    n = 30_000
+    monkeypatch.setattr(ph, "_BANDED_FROM", 1000)
+    banded = ph._hull_faces(n)
+    whole = ConvexHull(ph.fibonacci_sphere(n)).simplices
+
+    def key(faces):
+        return np.unique(np.sort(faces, axis=1), axis=0)
+
+    assert ph._is_closed_manifold(banded, n)
+    assert np.array_equal(key(banded), key(whole))
+
+
+def test_a_broken_band_seam_falls_back_to_the_global_hull(monkeypatch):
+    from scipy.spatial import ConvexHull as real_hull
+
+    from lungbench.geometry import phantom as ph
+
+    n = 5_000
+    monkeypatch.setattr(ph, "_BANDED_FROM", 1000)
+    monkeypatch.setattr(ph, "_BAND_MARGIN", 0)  # bands cut without overlap: their seams are not the hull's
+    calls = []
+    monkeypatch.setattr(ph, "ConvexHull", lambda points: calls.append(len(points)) or real_hull(points))
+    faces = ph._hull_faces(n)
+    assert calls == [n]  # the whole sphere, once the banded result failed its check
+    assert ph._is_closed_manifold(faces, n)

@@ -33,8 +33,10 @@ LADDER = (255, 1_000, 4_000, 16_000, 65_000, 260_000, 1_000_000, 3_000_000)
 SIDES = ("right", "left")
 MIN_VERTICES = 20
 MAX_VERTICES = 20_000_000
-_SHAPE_VERSION = "1"
+_SHAPE_VERSION = "2"  # 2: faces of large spheres in canonical order
 _CACHE_FROM = 100_000
+_BANDED_FROM = 200_000  # hull the sphere in parallel bands from this many points on
+_BAND_MARGIN = 6  # point spacings each band is widened by
 
 # shape parameters, mm (lung-local frame: +x medial, +y anterior, +z superior)
 _HALF_WIDTH = 50.0  # medio-lateral
@@ -77,17 +79,81 @@ def radius(u: np.ndarray, side: str = "right") -> np.ndarray:
 
 def fibonacci_sphere(n: int) -> np.ndarray:
     """``(n, 3)`` near-uniform unit vectors on the spherical Fibonacci lattice."""
-    i = np.arange(n) + 0.5
+    return _lattice_points(0, n, n)
+
+
+def _lattice_points(start: int, stop: int, n: int) -> np.ndarray:
+    """Points ``start … stop-1`` of the n-point lattice (the same values as :func:`fibonacci_sphere`)."""
+    i = np.arange(start, stop) + 0.5
     z = 1.0 - 2.0 * i / n
     phi = np.pi * (1.0 + 5.0**0.5) * i
     rho = np.sqrt(1.0 - z * z)
     return np.column_stack([rho * np.cos(phi), rho * np.sin(phi), z])
 
 
+def _band_faces(n: int, core: tuple[int, int], margin: int) -> np.ndarray:
+    """The hull faces whose smallest vertex index lies in ``core``, from the hull of the band
+    ``core`` widened by ``margin`` points on each side (the points are ordered by height)."""
+    lo, hi = max(0, core[0] - margin), min(n, core[1] + margin)
+    faces = ConvexHull(_lattice_points(lo, hi, n)).simplices.astype(np.int64) + lo
+    first = faces.min(axis=1)
+    return faces[(first >= core[0]) & (first < core[1])]
+
+
+def _is_closed_manifold(faces: np.ndarray, n: int) -> bool:
+    """``2n − 4`` faces, every edge in exactly two of them, every vertex used (a sphere)."""
+    if len(faces) != 2 * n - 4 or len(np.unique(faces)) != n:
+        return False
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)
+    return bool(np.all(counts == 2))
+
+
+def _hull_faces(n: int) -> np.ndarray:
+    """The convex hull of the n-point lattice. From ``_BANDED_FROM`` points on, the sphere is cut
+    into height bands hulled in parallel processes (qhull holds the GIL): on the sphere a hull face is fixed by the
+    points near it (its circumscribed cap is empty), so a band widened by 6 point spacings
+    gives the true faces away from its cut; each face is kept by the band holding its smallest
+    index. The result is checked to be a closed manifold of ``2n − 4`` faces, else the whole
+    sphere is hulled at once; either way the faces come in one canonical order, so the mesh does
+    not depend on the machine's core count."""
+    if n < _BANDED_FROM:
+        return ConvexHull(fibonacci_sphere(n)).simplices.astype(np.int64)
+    return _canonical(_banded_hull(n))
+
+
+def _canonical(faces: np.ndarray) -> np.ndarray:
+    """Faces in one order whatever made them (band count, fallback): each rotated to start at its
+    smallest index (the cyclic order, so the orientation, kept), then sorted."""
+    shift = np.argmin(faces, axis=1)
+    rows = np.arange(len(faces))[:, None]
+    faces = faces[rows, (shift[:, None] + np.arange(3)) % 3]
+    return faces[np.lexsort((faces[:, 2], faces[:, 1], faces[:, 0]))]
+
+
+def _banded_hull(n: int) -> np.ndarray:
+    """See :func:`_hull_faces`: one band a core, in forked processes."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    import os
+
+    workers = max(1, min(len(os.sched_getaffinity(0)), 32))
+    bands = max(4, workers)
+    edges = np.linspace(0, n, bands + 1).round().astype(int)
+    margin = int(_BAND_MARGIN * np.sqrt(np.pi * n))  # the index span of that many point spacings in height
+    jobs = [(n, (int(a), int(b)), margin) for a, b in zip(edges[:-1], edges[1:])]
+    # fork: the children only run NumPy and qhull, and a spawned child would re-import the user's script
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
+        faces = np.concatenate(list(pool.map(_band_faces, *zip(*jobs))))
+    if _is_closed_manifold(faces, n):
+        return faces
+    return ConvexHull(fibonacci_sphere(n)).simplices.astype(np.int64)
+
+
 def sphere_triangulation(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit vectors ``(n, 3)`` and outward faces ``(2n-4, 3)`` of the Fibonacci sphere."""
     u = fibonacci_sphere(n)
-    faces = ConvexHull(u).simplices.astype(np.int64)
+    faces = _hull_faces(n)
     a, b, c = u[faces[:, 0]], u[faces[:, 1]], u[faces[:, 2]]
     inward = np.einsum("ij,ij->i", np.cross(b - a, c - a), a + b + c) < 0
     faces[inward] = faces[inward][:, ::-1]
