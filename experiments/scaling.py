@@ -29,6 +29,8 @@ DEFAULTS = {
     "gpu_runs": [],  # the same, for --gpu
     "kernel_frames": 100,  # frames in one timed CUDA graph
     "kernel_repeats": 20,
+    "substep_graph": 100,  # mass_spring substeps in one timed CUDA graph
+    "substep_max_vertices": 1000000,
     "solve_vertices": 3000000,  # the size of the GPU solve study
     "solve_rhos": [0.9, 0.99, 0.999, 0.9999],
     "solve_tol": 1e-6,
@@ -109,11 +111,35 @@ def _kernel_rows(cfg, progress) -> list[dict]:
         mesh = load_mesh(f"phantom:{n}")
         method = registry.create("southwell", solver="jacobi", backend="warp", device=cfg["device"])
         method.prepare(mesh, scenarios.get("upright"))
-        rows.append(time_update(mesh.vertices, method.shot, method.direction, cfg["device"],
-                                frames=cfg["kernel_frames"], repeats=cfg["kernel_repeats"]))
+        row = time_update(mesh.vertices, method.shot, method.direction, cfg["device"], frames=cfg["kernel_frames"],
+                          repeats=cfg["kernel_repeats"])
+        row.update(_rival_kernels(cfg, mesh, row["precombined_s"]))
+        rows.append(row)
         if progress is not None:
             progress.update(1)
     return rows
+
+
+def _rival_kernels(cfg, mesh, update_s: float) -> dict:
+    """The rivals' device kernels at this size, beside the ``southwell`` update of the same run:
+    ``nurbs``' per-frame lattice evaluation (the grid and degree of its defaults) and one
+    ``mass_spring`` explicit substep of its surface network (a graph of ``substep_graph``
+    substeps; up to ``substep_max_vertices``, the network's build is host work)."""
+    from lungbench.contract import registry
+    from lungbench.numerics.kernels.springs_warp import DeviceSprings
+    from lungbench.physiology import scenarios
+
+    lattice = registry.create("nurbs").device_lattice(mesh, cfg["device"])
+    nurbs_s = lattice.seconds_per_frame(frames=cfg["kernel_frames"], repeats=cfg["kernel_repeats"])
+    out = {"nurbs_lattice_s": nurbs_s, "nurbs_ratio_to_update": nurbs_s / update_s}
+    if mesh.n_vertices <= cfg["substep_max_vertices"]:
+        system = registry.create("mass_spring", structure="surface").network(mesh, scenarios.get("upright"))
+        springs = DeviceSprings(system, cfg["device"])
+        springs.set_controller(mesh.volume, mesh.volume * 1.001, cfg["substep_graph"], 0.0, rest_volume=mesh.volume,
+                               compliance=1e9, dt=1e-7, tau_i=0.05, omega_b=1.0)  # the work does not depend on them
+        substep = springs.seconds_per_substep(substeps=cfg["substep_graph"], repeats=cfg["kernel_repeats"] // 4 or 1)
+        out.update(spring_substep_s=substep, substeps_per_s=1.0 / substep, n_springs=len(system.k))
+    return out
 
 
 def _solve_rows(cfg, progress, out: Path) -> list[dict]:
@@ -196,7 +222,9 @@ def fitted_slopes(rows, x="n_vertices", ys=("prepare_s", "frame_median_s"), min_
     return out
 
 
-def _plot(rows, figures: Path, name: str, title: str) -> str:
+def _plot(rows, figures: Path, name: str, title: str, beside=None) -> str:
+    """Prepare and frame time against n per label; ``beside`` (CPU rows, a ``gpu_label`` column
+    naming the GPU label each belongs to) dashed in the same colour."""
     import matplotlib.pyplot as plt
 
     from lungbench.harness.plotting import save
@@ -204,9 +232,13 @@ def _plot(rows, figures: Path, name: str, title: str) -> str:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     ok = rows[rows.status.isin(TIMED)]
     for label, g in ok.groupby("label", sort=False):
-        short = label
-        axes[0].loglog(g.n_vertices, g.prepare_s, "o-", label=short)
-        axes[1].loglog(g.n_vertices, g.frame_median_s, "o-", label=short)
+        line = axes[0].loglog(g.n_vertices, g.prepare_s, "o-", label=label)[0]
+        axes[1].loglog(g.n_vertices, g.frame_median_s, "o-", label=label)
+        if beside is not None and len(beside[beside.gpu_label == label]):
+            c = beside[beside.gpu_label == label]
+            tag = f"{c.label.iloc[0]} (CPU)"
+            axes[0].loglog(c.n_vertices, c.prepare_s, "x--", color=line.get_color(), label=tag)
+            axes[1].loglog(c.n_vertices, c.frame_median_s, "x--", color=line.get_color(), label=tag)
     axes[0].set_ylabel("prepare (s)")
     axes[1].set_ylabel("per-frame median (s)")
     for ax in axes:
@@ -259,7 +291,7 @@ def report(folder: Path, figures: Path) -> str:
 def _kernel_section(kernel_rows) -> list[str]:
     k = kernel_rows.copy()
     for col in ("precombined_s", "memcpy_same_bytes_s", "copy_kernel_same_bytes_s", "paper_form_s",
-                "paper_copy_same_bytes_s", "interactive_frame_s"):
+                "paper_copy_same_bytes_s", "interactive_frame_s", "nurbs_lattice_s", "spring_substep_s"):
         if col in k:  # rows of an older run may lack the copy-kernel baseline
             k[col[:-2] + "_us"] = k[col] * 1e6
     k["n_vertices"] = k.n_vertices.map("{:,}".format)
@@ -284,7 +316,30 @@ def _kernel_section(kernel_rows) -> list[str]:
         f"At {int(big.n_vertices):,} vertices the update takes {big.precombined_s * 1e6:.1f} µs, "
         f"{big.ratio_to_copy:.3f}× the same-bytes copy ({big.effective_tb_per_s:.2f} TB/s).",
         "",
+        *_rival_kernel_section(k),
     ]
+
+
+def _rival_kernel_section(k) -> list[str]:
+    """The rivals' kernels of the same run (rows of an older run lack them)."""
+    if "nurbs_lattice_us" not in k:
+        return []
+    cols = [c for c in ("n_vertices", "precombined_us", "nurbs_lattice_us", "nurbs_ratio_to_update", "n_springs",
+                        "spring_substep_us", "substeps_per_s") if c in k]
+    lines = ["### The rivals' kernels on the device, same run", "", k[cols].to_markdown(index=False, floatfmt=".3g"), "",
+             "`nurbs_lattice`: the `nurbs` lattice (its default grid and degree) evaluated at every vertex, the "
+             "basis computed in the kernel from each vertex's parameters, a graph of frames as above; "
+             "`nurbs_ratio_to_update` is against the `southwell` update (`precombined`) of the same row. "
+             "`spring_substep`: one explicit `mass_spring` substep of its surface network (springs on the "
+             "edges, bending and recoil springs; `n_springs`), fused kernels with the volume reduction and the "
+             "pressure controller on the device, a graph of substeps timed with CUDA events."]
+    sub = k[k.get("substeps_per_s").notna()] if "substeps_per_s" in k else k.iloc[0:0]
+    if len(sub):
+        top = sub.iloc[-1]
+        lines += ["", f"At {top.n_vertices} vertices the mass-spring network takes {top.spring_substep_us:.0f} µs a "
+                      f"substep: {top.substeps_per_s:,.0f} substeps/s (Neylon and Santhanam's GPU mass-spring-damper "
+                      "lung, 2014: more than 30 iterations/s at more than 1 M masses)."]
+    return lines + [""]
 
 
 def _solve_plot(solve, figures: Path, card: str) -> str:
@@ -355,12 +410,14 @@ def report_gpu(folder: Path, figures: Path, card: str) -> str:
     lines += _beside_the_cpu(folder)
     if (folder / "ladder.csv").exists():
         rows = read_table(folder / "ladder.csv")
+        cpu = _cpu_counterparts(folder, rows)
         lines += ["### Runs through the harness on `cuda:0`", "", *_ladder_provenance(folder)]
         lines += [
-            _plot(rows, figures, "scaling_gpu.png", f"GPU ({card}): time against vertex count"),
+            _plot(rows, figures, "scaling_gpu.png", f"GPU ({card}, solid) beside the CPU paths (dashed)", cpu),
             "",
             _ladder_table(rows),
             "",
+            *_beside_table(rows, cpu, folder),
             "Fitted log-log slopes (n ≥ 4 000; 1 = linear):",
             "",
             pd.DataFrame(fitted_slopes(rows)).to_markdown(index=False, floatfmt=".2f"),
@@ -370,6 +427,48 @@ def report_gpu(folder: Path, figures: Path, card: str) -> str:
             "frame cost.",
         ]
     return "\n".join(lines)
+
+
+def _cpu_counterparts(folder: Path, rows):
+    """For each GPU label, the CPU ladder rows (``make bench``, beside ``gpu/``) of the same method
+    on its host path (``backend`` numpy, or the method's only path), with a ``gpu_label`` column."""
+    path = folder.parent.parent / "scaling" / "ladder.csv"
+    if not path.exists():
+        return None
+    cpu = read_table(path)
+    cpu = cpu[cpu.status.isin(TIMED)]
+    host = cpu[cpu.get("backend", pd.Series("numpy", index=cpu.index)).fillna("numpy") != "warp"]
+    parts = []
+    for label, g in rows.groupby("label", sort=False):
+        same = host[host.method == g.method.iloc[0]]
+        if len(same):
+            first = same.label.iloc[0]  # the method's first CPU configuration in configs/scaling.toml
+            parts.append(same[same.label == first].assign(gpu_label=label))
+    return pd.concat(parts) if parts else None
+
+
+def _beside_table(rows, cpu, folder: Path) -> list[str]:
+    """GPU and CPU prepare and frame times of each method at the sizes both ran."""
+    if cpu is None:
+        return []
+    import json
+
+    gpu = rows[rows.status.isin(TIMED)]
+    merged = gpu.merge(cpu, left_on=["label", "n_vertices"], right_on=["gpu_label", "n_vertices"],
+                       suffixes=("_gpu", "_cpu"))
+    if merged.empty:
+        return []
+    table = pd.DataFrame({"GPU label": merged.label_gpu, "CPU label": merged.label_cpu, "n_vertices": merged.n_vertices,
+                          "prepare_s GPU": merged.prepare_s_gpu, "prepare_s CPU": merged.prepare_s_cpu,
+                          "frame_ms GPU": merged.frame_median_s_gpu * 1e3, "frame_ms CPU": merged.frame_median_s_cpu * 1e3,
+                          "frame CPU/GPU": merged.frame_median_s_cpu / merged.frame_median_s_gpu})
+    meta_path = folder.parent.parent / "metadata.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    return ["#### Each method beside its CPU path", "", table.to_markdown(index=False, floatfmt=".3g"), "",
+            f"CPU rows: the `make bench` ladder (`scaling/ladder.csv`), {meta.get('cpu_count', '?')}-core "
+            f"`{meta.get('cpu', '?')}`: another machine, so the ratio sets two set-ups side by side. A GPU frame "
+            "here includes the copy of the positions back to the host. `arap` (libigl) and `fem` have no GPU path.",
+            ""]
 
 
 def _ladder_provenance(folder: Path) -> list[str]:

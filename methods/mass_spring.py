@@ -138,6 +138,12 @@ class MassSpringMethod(Method):
     # ---- set-up -----------------------------------------------------------------------------------
     def build(self, mesh, scenario) -> MassSpring:
         """The spring system at the calibrated stiffness (no time step chosen yet)."""
+        system = self.network(mesh, scenario)
+        self._calibrate(system, mesh)
+        return system
+
+    def network(self, mesh, scenario) -> MassSpring:
+        """The spring network with relative stiffnesses (k₀ = 1, not yet calibrated)."""
         p = self.params
         n = mesh.n_vertices
         S = scenario.fields(mesh).compliance
@@ -169,7 +175,13 @@ class MassSpringMethod(Method):
         ends = np.where(springs[:, 1] >= len(S), springs[:, 0], springs[:, 1])
         weight = np.concatenate([np.broadcast_to(w, len(g)) for g, w in groups]) / (0.5 * (S[springs[:, 0]] + S[ends]))
         tether = TETHER * float(weight.mean()) if p["anchor"] == "tethers" else 0.0
-        system = MassSpring(nodes, springs, weight, masses, mesh.faces, fixed, tether=tether)
+        return MassSpring(nodes, springs, weight, masses, mesh.faces, fixed, tether=tether)
+
+    def _calibrate(self, system: MassSpring, mesh) -> None:
+        """Scale the network so that its static pressure-volume compliance is a healthy lung's,
+        and set the breathing mode and the damping from it."""
+        p = self.params
+        masses = system.mass
         # calibrate k0: the static response to unit pressure, with unit k0
         K = -system.stiffness_matrix(clamp=False)
         keep = np.flatnonzero(np.repeat(system.free > 0, 3))
@@ -192,7 +204,6 @@ class MassSpringMethod(Method):
         if p["spring_damping"] > 0:  # a damping ratio at the highest frequency: β = 2ξ/ω_max
             system.beta = 2.0 * p["spring_damping"] / system.largest_frequency()
         self._mode = mode
-        return system
 
     def prepare(self, mesh, scenario):
         p = self.params

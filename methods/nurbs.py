@@ -59,16 +59,17 @@ XCAT_CHEST_MM = 12.0
 class SplinePatch:
     """One lung's spline: directions, control points, the vertices' parameters and basis."""
 
-    def __init__(self, directions, control, params, fit_map=None):
+    def __init__(self, directions, control, params, fit_map=None, basis: bool = True):
         self.directions = directions
         self.control = control  # (n_control, 3)
         self.params = params  # (m, d) knot parameters of the lung's vertices
-        self.basis = tensor_design(directions, params)
+        self.basis = tensor_design(directions, params) if basis else None
         self.fit_map = fit_map  # unknowns -> control points (surface: collapsed poles)
 
 
-def volume_patch(points: np.ndarray, grid: int, degree: int) -> SplinePatch:
-    """The identity FFD lattice around ``points``."""
+def volume_patch(points: np.ndarray, grid: int, degree: int, basis: bool = True) -> SplinePatch:
+    """The identity FFD lattice around ``points`` (``basis=False``: without the sparse basis,
+    for the device evaluation, which computes it)."""
     lo, hi = points.min(axis=0), points.max(axis=0)
     pad = PAD * (hi - lo)
     lo, hi = lo - pad, hi + pad
@@ -77,7 +78,7 @@ def volume_patch(points: np.ndarray, grid: int, degree: int) -> SplinePatch:
     net = np.stack(np.meshgrid(*g, indexing="ij"), axis=-1).reshape(-1, 3)
     control = lo + net * (hi - lo)
     params = np.column_stack([d.to_parameter((points[:, k] - lo[k]) / (hi[k] - lo[k])) for k, d in enumerate(directions)])
-    return SplinePatch(directions, control, params)
+    return SplinePatch(directions, control, params, basis=basis)
 
 
 def spherical_parameters(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -201,6 +202,19 @@ class Nurbs(Method):
         weighted = np.asarray(B.T @ self._vertex_compliance[patch.indices]).ravel()
         seen = support > 1e-12 * support.max()
         return np.where(seen, weighted / np.where(seen, support, 1.0), at_point)
+
+    def device_lattice(self, mesh, device: str):
+        """The lattices of this method's parameters around each lung of ``mesh`` on a Warp
+        ``device``, without preparing the method (no host basis: for timing the evaluation)."""
+        from lungbench.numerics.kernels.splines_warp import DeviceLattice
+
+        patches = []
+        for label in range(mesh.n_components):
+            idx = np.flatnonzero(mesh.components == label)
+            patch = volume_patch(mesh.vertices[idx], self.params["grid"], self.params["degree"], basis=False)
+            patch.indices = idx
+            patches.append(patch)
+        return DeviceLattice(mesh.vertices, patches, device)
 
     def frame(self, target_volume):
         if self.lattice is None:

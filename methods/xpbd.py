@@ -40,6 +40,11 @@ iterations (40) at a diverging step still diverge. The volume follows to 5–13 
 volume at the worst frame. ``solver = vbd`` holds the 255-vertex lung to 0.5 % but diverges on
 the 1000-vertex phantom within a tidal breath (frame 11 at 10 substeps, 20 at 20): offered, not
 recommended.
+
+**The default, 100 substeps a frame (dt = 1 ms).** 50 hold the egg phantom but not the
+anatomical lungs: on ``anatomical:1000`` a 2 s sine breath blows up at frame 8 (382 substeps);
+100 hold it and ``anatomical-pair:1000`` to 2.5 % of the tidal volume at the worst frame (this
+machine, Warp cpu).
 """
 from __future__ import annotations
 
@@ -71,7 +76,7 @@ class Xpbd(Method):
     parameters = {
         "solver": list(SOLVERS),
         "iterations": [10, 2, 5, 20, 40],
-        "substeps": [50, 10, 20, 100],
+        "substeps": [100, 10, 20, 50],
         "relaxation": [0.3],
         "stiffness": [1.0, 10.0, 100.0, 1000.0],
         "young_kpa": [3.0],

@@ -47,5 +47,7 @@ def test_scaling_gpu_part_runs_on_the_warp_cpu_device(tmp_path):
     assert len(solve) == 4 * 3  # 2 rhos + the physical one, 4 solvers each
     kernel = read_table(tmp_path / "kernel.csv")
     assert list(kernel.n_vertices) == [255, 1000]
+    assert (kernel.nurbs_lattice_s > 0).all() and (kernel.substeps_per_s > 0).all()  # the rivals' kernels
     text = scaling.report_gpu(tmp_path, tmp_path / "figures", "a test card")
     assert "a test card" in text and "### The shot solve on the GPU" in text
+    assert "### The rivals' kernels on the device" in text

@@ -95,6 +95,10 @@ class ShotHierarchy:
             self.levels.append(level)
         coarse = ml.levels[-1].A.toarray()
         self.coarse_factor = sla.cho_factor(coarse, lower=True)
+        # on a device the coarsest solve is a dense product with the inverse (≤ MAX_COARSE²
+        # entries): no round trip to the host inside a V-cycle
+        self.coarse_inverse = (None if self.xp is np else
+                               self.xp.asarray(sla.cho_solve(self.coarse_factor, np.eye(len(coarse)))))
         self.setup_s = time.perf_counter() - t0
 
     def _put(self, M: sp.csr_matrix):
@@ -105,7 +109,7 @@ class ShotHierarchy:
     def _coarse_solve(self, b):
         if self.xp is np:
             return sla.cho_solve(self.coarse_factor, b)
-        return self.xp.asarray(sla.cho_solve(self.coarse_factor, self.xp.asnumpy(b)))
+        return self.coarse_inverse @ b
 
     def vcycle(self, b, k: int = 0):
         """One V-cycle for ``A_k x = b`` from x = 0 (a symmetric preconditioner: the same
