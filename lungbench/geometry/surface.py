@@ -8,6 +8,21 @@ from __future__ import annotations
 import numpy as np
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise ``a × b`` of ``(m, 3)`` arrays: the bits of ``np.cross``, in about half its time
+    (no axis shuffling, products into the output's columns)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    np.multiply(a1, b2, out=out[..., 0])
+    out[..., 0] -= a2 * b1
+    np.multiply(a2, b0, out=out[..., 1])
+    out[..., 1] -= a0 * b2
+    np.multiply(a0, b1, out=out[..., 2])
+    out[..., 2] -= a1 * b0
+    return out
+
+
 def face_corners(V: np.ndarray, F: np.ndarray):
     """The three corner arrays ``(m, 3)`` of every face."""
     return V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
@@ -16,7 +31,7 @@ def face_corners(V: np.ndarray, F: np.ndarray):
 def face_area_vectors(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """``(m, 3)``: face normal times face area (half the edge cross product)."""
     a, b, c = face_corners(V, F)
-    return 0.5 * np.cross(b - a, c - a)
+    return 0.5 * cross(b - a, c - a)
 
 
 def signed_volume(V: np.ndarray, F: np.ndarray) -> float:
@@ -25,7 +40,7 @@ def signed_volume(V: np.ndarray, F: np.ndarray) -> float:
     A unit right tetrahedron gives 1/6, and the sign flips with the orientation.
     """
     a, b, c = face_corners(V, F)
-    return float(np.einsum("ij,ij->", a, np.cross(b, c)) / 6.0)
+    return float(np.einsum("ij,ij->", a, cross(b, c)) / 6.0)
 
 
 def volume_gradient(V: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -36,9 +51,9 @@ def volume_gradient(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """
     a, b, c = face_corners(V, F)
     g = np.zeros_like(V, dtype=float)
-    np.add.at(g, F[:, 0], np.cross(b, c))
-    np.add.at(g, F[:, 1], np.cross(c, a))
-    np.add.at(g, F[:, 2], np.cross(a, b))
+    np.add.at(g, F[:, 0], cross(b, c))
+    np.add.at(g, F[:, 1], cross(c, a))
+    np.add.at(g, F[:, 2], cross(a, b))
     return g / 6.0
 
 
@@ -64,12 +79,12 @@ def surface_measures(V: np.ndarray, F: np.ndarray) -> tuple[float, np.ndarray, n
     """``(signed_volume, face_area_vectors, triangle_quality)`` from one gather of the corners
     (the per-frame metrics of a large mesh; each alone gathers them again)."""
     a, b, c = face_corners(V, F)
-    volume = float(np.einsum("ij,ij->", a, np.cross(b, c)) / 6.0)
-    return volume, 0.5 * np.cross(b - a, c - a), _quality(a, b, c)
+    volume = float(np.einsum("ij,ij->", a, cross(b, c)) / 6.0)
+    return volume, 0.5 * cross(b - a, c - a), _quality(a, b, c)
 
 
 def _quality(a, b, c) -> np.ndarray:
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    area = 0.5 * np.linalg.norm(cross(b - a, c - a), axis=1)
     edge2 = (
         np.einsum("ij,ij->i", b - a, b - a)
         + np.einsum("ij,ij->i", c - b, c - b)
@@ -89,13 +104,17 @@ def cubic_volume_coefficients(V0: np.ndarray, W: np.ndarray, F: np.ndarray) -> n
     a, b, c = face_corners(V0, F)
     da, db, dc = face_corners(W, F)
 
-    def triple(x, y, z):
-        return float(np.einsum("ij,ij->", x, np.cross(y, z)))
+    def dot(x, y):
+        return float(np.einsum("ij,ij->", x, y))
 
-    c0 = triple(a, b, c)
-    c1 = triple(da, b, c) + triple(a, db, c) + triple(a, b, dc)
-    c2 = triple(da, db, c) + triple(da, b, dc) + triple(a, db, dc)
-    c3 = triple(da, db, dc)
+    # (a + s·da)·((b + s·db) × (c + s·dc)), expanded with four cross products
+    bc, dbdc = cross(b, c), cross(db, dc)
+    mixed = cross(db, c)
+    mixed += cross(b, dc)
+    c0 = dot(a, bc)
+    c1 = dot(da, bc) + dot(a, mixed)
+    c2 = dot(da, mixed) + dot(a, dbdc)
+    c3 = dot(da, dbdc)
     return np.array([c0, c1, c2, c3]) / 6.0
 
 

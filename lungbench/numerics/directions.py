@@ -60,11 +60,13 @@ RADIAL_BASED = ("paper", "radial")
 def star_shaped_lungs(mesh: Mesh) -> bool:
     """True when every lung (component) is star-shaped about the centroid of its points — the
     centre :func:`radial` scales from: every face of the lung faces away from it."""
+    face_lung = mesh.components[mesh.faces[:, 0]]
     for label in range(mesh.n_components):
-        faces = mesh.faces[mesh.components[mesh.faces[:, 0]] == label]
+        mine = slice(None) if mesh.n_components == 1 else face_lung == label  # one lung: no copies
         centre = mesh.vertices[mesh.components == label].mean(axis=0)
-        a = mesh.vertices[faces[:, 0]]
-        if not np.all(np.einsum("ij,ij->i", a - centre, mesh.face_area_vectors[mesh.components[mesh.faces[:, 0]] == label]) > 0):
+        a = mesh.vertices[mesh.faces[mine, 0]]
+        a -= centre
+        if not np.all(np.einsum("ij,ij->i", a, mesh.face_area_vectors[mine]) > 0):
             return False
     return True
 
