@@ -168,7 +168,8 @@ class Nurbs(Method):
             patch.motion = self._control_motion(mesh, scenario, patch, label, points)
             velocity[idx] = evaluate(patch.basis, patch.motion)
             self.patches.append(patch)
-        self.motion = LinearMotion.for_mesh(mesh, velocity, p["volume_control"], scenario)
+        self.motion = LinearMotion.for_mesh(mesh, velocity, p["volume_control"], scenario,
+                                            device=p["device"] if p["backend"] == "warp" else None)
         self.n_vertices = mesh.n_vertices
         self.lattice = None
         if p["backend"] == "warp":

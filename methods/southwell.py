@@ -151,7 +151,8 @@ class Southwell(Method):
         self.result = result
         shot = problem.shot(result.shot)
         self.shot = shot / shot.mean()  # the scale is absorbed by s
-        warnings = [dirs.fold_warning(p["direction"], mesh), valence_warning(p, mesh)]
+        device = p["device"] if self._on_device else None
+        warnings = [dirs.fold_warning(p["direction"], mesh, device), valence_warning(p, mesh)]
         self.warning = "; ".join(w for w in warnings if w)
         if self.warning:
             key = (mesh.content_hash, p["direction"], p["weights"], p["transfer"])
@@ -164,7 +165,8 @@ class Southwell(Method):
             self.direction = southwell_warp.paper_directions(mesh.adjacency, self.shot, dirs.radial(mesh), p["device"])
         else:
             self.direction = dirs.directions(p["direction"], mesh, self.shot)
-        self.motion = LinearMotion.for_mesh(mesh, self.shot[:, None] * self.direction, p["volume_control"], scenario)
+        self.motion = LinearMotion.for_mesh(mesh, self.shot[:, None] * self.direction, p["volume_control"], scenario,
+                                            device=device)
         self.device_motion = None
         self.update_on = "host"
         if self._on_device:

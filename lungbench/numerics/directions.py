@@ -57,9 +57,14 @@ def paper(adjacency: sp.csr_matrix, shot: np.ndarray, start: np.ndarray) -> np.n
 RADIAL_BASED = ("paper", "radial")
 
 
-def star_shaped_lungs(mesh: Mesh) -> bool:
+def star_shaped_lungs(mesh: Mesh, device: str | None = None) -> bool:
     """True when every lung (component) is star-shaped about the centroid of its points — the
-    centre :func:`radial` scales from: every face of the lung faces away from it."""
+    centre :func:`radial` scales from: every face of the lung faces away from it. With a CUDA
+    ``device`` the faces are checked there."""
+    if device is not None and device.startswith("cuda"):
+        from lungbench.numerics.kernels.surface_warp import faces_facing_inwards
+
+        return not faces_facing_inwards(mesh.vertices, mesh.faces, mesh.components, device).any()
     face_lung = mesh.components[mesh.faces[:, 0]]
     for label in range(mesh.n_components):
         mine = slice(None) if mesh.n_components == 1 else face_lung == label  # one lung: no copies
@@ -71,10 +76,10 @@ def star_shaped_lungs(mesh: Mesh) -> bool:
     return True
 
 
-def fold_warning(kind: str, mesh: Mesh) -> str:
+def fold_warning(kind: str, mesh: Mesh, device: str | None = None) -> str:
     """A one-line warning when direction ``kind`` assumes a star shape that ``mesh`` lacks
     ("" otherwise)."""
-    if kind not in RADIAL_BASED or star_shaped_lungs(mesh):
+    if kind not in RADIAL_BASED or star_shaped_lungs(mesh, device):
         return ""
     return (f"the mesh is not star-shaped about its lung centroid, and direction={kind} starts from the "
             "centroid ray, which points inwards on part of the surface: the surface may fold "

@@ -42,19 +42,24 @@ class LinearMotion:
     """
 
     def __init__(self, rest: np.ndarray, velocity: np.ndarray, faces: np.ndarray, volume_control: str = "exact",
-                 components: np.ndarray | None = None, shares=()):
+                 components: np.ndarray | None = None, shares=(), device: str | None = None,
+                 rest_volume: float | None = None):
         self.rest = np.ascontiguousarray(rest, dtype=np.float64)
         self.velocity = np.ascontiguousarray(velocity, dtype=np.float64)
-        self.control = CubicVolumeControl(self.rest, self.velocity, faces, volume_control)
+        faces = np.asarray(faces)
+        several = components is not None and int(np.max(components)) > 0
+        face_lung = np.asarray(components)[faces[:, 0]] if several else None
+        cubic = self._device_cubic(faces, face_lung, device, rest_volume)
+        self.control = CubicVolumeControl(self.rest, self.velocity, faces, volume_control,
+                                          None if cubic is None else cubic[0])
         self._out = np.empty_like(self.rest)
         self.components = None
         self._compiled = None
-        if components is not None and int(np.max(components)) > 0:
+        if several:
             self.components = np.asarray(components)
             lungs = range(int(self.components.max()) + 1)
-            face_lung = self.components[np.asarray(faces)[:, 0]]
-            self.lung_controls = [CubicVolumeControl(self.rest, self.velocity, np.asarray(faces)[face_lung == c],
-                                                     volume_control) for c in lungs]
+            self.lung_controls = [CubicVolumeControl(self.rest, self.velocity, faces[face_lung == c], volume_control,
+                                                     None if cubic is None else cubic[1][c]) for c in lungs]
             self.shares = tuple(shares)
         if len(self.rest) >= COMPILED_MIN_VERTICES and int(np.max(self.components if self.components is not None
                                                                  else [0])) < 255:
@@ -63,11 +68,30 @@ class LinearMotion:
             if host_update.available():
                 self._compiled = host_update.HostUpdate(self.rest, self.velocity, self._out, self.components)
 
+    def _device_cubic(self, faces, face_lung, device, rest_volume):
+        """``(whole, per lung)`` cubics from per-face terms computed on a CUDA ``device`` (None on
+        the host path). The whole mesh's constant term is ``rest_volume`` when given (the mesh's
+        own volume, so the rest target gives s = 0 exactly)."""
+        if device is None or not device.startswith("cuda"):
+            return None
+        from lungbench.numerics.kernels.surface_warp import cubic_terms
+
+        terms = cubic_terms(self.rest, self.velocity, faces, device)
+        whole = terms.sum(axis=0) / 6.0
+        if rest_volume is not None:
+            whole[0] = rest_volume
+        lungs = None
+        if face_lung is not None:
+            lungs = np.stack([np.bincount(face_lung, weights=terms[:, k]) for k in range(4)], axis=1) / 6.0
+        return whole, lungs
+
     @classmethod
-    def for_mesh(cls, mesh, velocity, volume_control: str, scenario=None) -> "LinearMotion":
-        """Per-lung control on a mesh of several lungs, with the scenario's ``lung_shares``."""
+    def for_mesh(cls, mesh, velocity, volume_control: str, scenario=None, device: str | None = None) -> "LinearMotion":
+        """Per-lung control on a mesh of several lungs, with the scenario's ``lung_shares``; with a
+        CUDA ``device``, the volume cubic is computed there."""
         shares = getattr(scenario, "lung_shares", ()) if scenario is not None else ()
-        return cls(mesh.vertices, velocity, mesh.faces, volume_control, mesh.components, shares)
+        return cls(mesh.vertices, velocity, mesh.faces, volume_control, mesh.components, shares, device=device,
+                   rest_volume=mesh.volume if device is not None else None)
 
     def frame(self, target_volume: float) -> np.ndarray:
         if self.components is not None:

@@ -26,12 +26,15 @@ class CubicVolumeControl:
         ``w``, the displacement per unit s (the paper's ``Shot[i]·Normal[i]``).
     faces : (m, 3) int
     mode : {"exact", "sav"}
+    coefficients : (4,) float, optional
+        The cubic, when it was computed elsewhere (on a device); the positions are then unused.
     """
 
-    def __init__(self, rest_positions, velocity, faces, mode: str = "exact"):
+    def __init__(self, rest_positions, velocity, faces, mode: str = "exact", coefficients=None):
         if mode not in VOLUME_CONTROLS:
             raise ValueError(f"unknown volume control {mode!r}; valid: {', '.join(VOLUME_CONTROLS)}")
-        self.coefficients = cubic_volume_coefficients(rest_positions, velocity, faces)
+        self.coefficients = (cubic_volume_coefficients(rest_positions, velocity, faces) if coefficients is None
+                             else np.asarray(coefficients, dtype=float))
         self.mode = mode
         self.rest_volume = float(self.coefficients[0])
         self.rate = float(self.coefficients[1])  # dV/ds at rest
