@@ -61,8 +61,8 @@ class LinearMotion:
             self.lung_controls = [CubicVolumeControl(self.rest, self.velocity, faces[face_lung == c], volume_control,
                                                      None if cubic is None else cubic[1][c]) for c in lungs]
             self.shares = tuple(shares)
-        if len(self.rest) >= COMPILED_MIN_VERTICES and int(np.max(self.components if self.components is not None
-                                                                 else [0])) < 255:
+        lungs = 1 if self.components is None else int(self.components.max()) + 1
+        if len(self.rest) >= COMPILED_MIN_VERTICES and lungs <= 255:  # the kernel's lung labels are uint8
             from lungbench.numerics.kernels import host_update
 
             if host_update.available():

@@ -27,7 +27,7 @@ from lungbench.numerics.kernels.warp_runtime import check_device, warp
 wp = warp()
 
 #: terms summed by one thread of a reduction level
-CHUNK = 64
+CHUNK = wp.constant(64)
 
 # controller state, a float64 array: inputs set by the host each frame, state carried on the device
 START, TARGET, STEP, STEPS, INTEGRAL, PRESSURE, REST_VOLUME, COMPLIANCE, DT, TAU_I, OMEGA_B = range(11)
@@ -46,7 +46,7 @@ def chunk_sums(src: wp.array(dtype=wp.float64), n: int, out: wp.array(dtype=wp.f
     """``out[c] = Σ src[c·CHUNK : (c+1)·CHUNK]`` (the last chunk cut at ``n``), in order."""
     c = wp.tid()
     total = wp.float64(0.0)
-    for k in range(c * 64, wp.min(c * 64 + 64, n)):
+    for k in range(c * CHUNK, wp.min(c * CHUNK + CHUNK, n)):
         total += src[k]
     out[c] = total
 
@@ -125,11 +125,11 @@ class DeviceSprings:
         others = np.concatenate([system.j, system.i])
         k2 = np.concatenate([system.k, system.k])
         L2 = np.concatenate([system.rest_length, system.rest_length])
-        self._spring_start, (other, k, L0) = incidence(n, ends, [others, k2, L2])
+        spring_start, (other, k, L0) = incidence(n, ends, [others, k2, L2])
         F = system.faces if system.faces is not None else np.zeros((0, 3), np.int64)
         corner_owner = F.T.reshape(-1)  # corner c of face f: grad += cross(next, after next)
         pairs = np.concatenate([F[:, [1, 2]], F[:, [2, 0]], F[:, [0, 1]]])
-        self._face_start, (pair,) = incidence(n, corner_owner, [pairs])
+        face_start, (pair,) = incidence(n, corner_owner, [pairs])
 
         def up(a, dtype):
             return wp.array(a, dtype=dtype, device=device)
@@ -137,9 +137,9 @@ class DeviceSprings:
         self.rest = up(system.rest, wp.vec3d)
         self.x = [up(system.x, wp.vec3d), up(system.x, wp.vec3d)]
         self.v = [up(system.v, wp.vec3d), up(system.v, wp.vec3d)]
-        self.spring_start, self.spring_other = up(self._spring_start, wp.int32), up(other.astype(np.int32), wp.int32)
+        self.spring_start, self.spring_other = up(spring_start, wp.int32), up(other.astype(np.int32), wp.int32)
         self.spring_k, self.spring_length = up(k, wp.float64), up(L0, wp.float64)
-        self.face_start, self.face_pair = up(self._face_start, wp.int32), up(pair.astype(np.int32), wp.vec2i)
+        self.face_start, self.face_pair = up(face_start, wp.int32), up(pair.astype(np.int32), wp.vec2i)
         self.faces = up(F.astype(np.int32), wp.vec3i)
         self.inv_mass, self.free = up(system.inv_mass, wp.float64), up(system.free, wp.float64)
         self.state = wp.zeros(CONTROL_SIZE, dtype=wp.float64, device=device)
