@@ -62,7 +62,7 @@ def _cpu_rows(cfg: dict, n: int) -> list[dict]:
     for rho_kind in ("fixed", "physical"):
         mesh, strain, rho, E, K, t = _system(n, rho_kind, cfg)
         t0 = time.perf_counter()
-        hierarchy = amg.ShotHierarchy(K)
+        hierarchy = amg.AmgHierarchy(K)
         setup = time.perf_counter() - t0
         r = amg.pcg_shot(hierarchy, K, t, E, tol=cfg["tol"])
         rows.append(_row(n, rho_kind, rho, "host", "amg", status="ok", iterations=r.iterations, setup_s=setup,
@@ -87,7 +87,7 @@ def _gpu_rows(cfg: dict, n: int, last_cg: dict) -> list[dict]:
     for rho_kind in ("fixed", "physical"):
         mesh, strain, rho, E, K, t = _system(n, rho_kind, cfg)
         t0 = time.perf_counter()
-        hierarchy = amg.ShotHierarchy(K, device=device)
+        hierarchy = amg.AmgHierarchy(K, device=device)
         setup = time.perf_counter() - t0
         amg.pcg_shot(hierarchy, K, t, E, tol=cfg["tol"])  # warm-up: CuPy's kernels compile on first use
         r = amg.pcg_shot(hierarchy, K, t, E, tol=cfg["tol"])

@@ -26,6 +26,12 @@ solved on a coarser tet mesh of the same shape — the surface decimated by quad
 (``fast-simplification``) to that many vertices — and the field is interpolated onto the
 surface (barycentric on the nearest coarse triangle). Meshes above ``max_vertices`` are skipped
 with the reason.
+
+The linear solve (``linear_solver``): ``auto`` — SuperLU for small systems, pyamg's
+smoothed-aggregation CG above; ``direct``; ``amg`` — the portable smoothed-aggregation CG of
+:mod:`lungbench.numerics.amg` (hierarchy built on the host from the rigid-body modes, CG and
+V-cycles on ``device``). ``device=cuda:N`` runs that AMG-CG on the GPU through CuPy; tet meshing
+and assembly stay on the host. ``solver_s`` in the stats is the linear solve alone.
 """
 from __future__ import annotations
 
@@ -36,7 +42,7 @@ from scipy.spatial import cKDTree
 
 from lungbench.geometry.anatomy import hilum_vertices, hilum_vertices_like, lung_anatomy
 from lungbench.numerics.cavity import TETHER_STRENGTH, hilum_tether, thoracic_cavity
-from lungbench.numerics.elasticity import solve_sliding, solve_traction, tet_mesh
+from lungbench.numerics.elasticity import LINEAR_SOLVERS, solve_sliding, solve_traction, tet_mesh
 from lungbench.physiology.breathing_mechanics import cavity_shares
 from lungbench.core.errors import MeshError, UserError
 from lungbench.geometry.surface import surface_interpolation
@@ -67,6 +73,10 @@ class Fem(Method):
         "max_vertices": [3_000_000],
         "max_tet_vertices": [20000],
         "volume_control": list(VOLUME_CONTROLS),
+        # the elasticity solve (numerics.elasticity._solve_free): auto = SuperLU for small
+        # systems, pyamg CG above; amg = the portable AMG-CG, its iterations on `device`
+        "linear_solver": list(LINEAR_SOLVERS),
+        "device": ["cpu", "cuda:0"],
     }
 
     def validate(self):
@@ -83,11 +93,21 @@ class Fem(Method):
             raise UserError(f"fem: tether must be >= 0 (0: the hilum region held fixed); got {p['tether']}")
         if p["diaphragm_share"] > 1.0:
             raise UserError(f"fem: diaphragm_share must be in [0, 1] (negative: the posture's); got {p['diaphragm_share']}")
+        device = str(p["device"])
+        if not (device == "cpu" or device == "cuda" or (device.startswith("cuda:") and device[5:].isdigit())):
+            raise UserError(f"fem: device must be cpu, cuda or cuda:N; got {device!r}")
+        if device != "cpu" and p["linear_solver"] == "direct":
+            raise UserError(f"fem: linear_solver=direct runs on the host; use linear_solver=amg (or auto) with "
+                            f"device={device}")
         if p["constraint"] == "minimal" and p["loading"] == "cavity":
             raise UserError("fem: loading=cavity holds the hilum (the lung could slide rigidly along its cavity "
                             "otherwise); use constraint=hilum")
 
     def skip(self, mesh, scenario):
+        if self.params["device"] != "cpu":
+            reason = _cuda_missing(self.params["device"])
+            if reason:
+                return True, reason
         if mesh.n_vertices > self.params["max_vertices"]:
             return True, (f"fem: {mesh.n_vertices} vertices is above max_vertices={self.params['max_vertices']} "
                           "(tet-meshing and solving that takes too long); raise max_vertices to run it")
@@ -116,6 +136,8 @@ class Fem(Method):
         self.hilum = fixed  # the solid's surface vertices (= tet nodes) of the hilum
         self.held = fixed  # those held fixed (loading=cavity with a tether: none)
         t0 = time.perf_counter()
+        # on a GPU the linear solve is the device's AMG-CG (auto picks it there)
+        solver = dict(linear_solver="amg" if p["device"] != "cpu" else p["linear_solver"], device=p["device"])
         if p["loading"] == "cavity":
             share = p["diaphragm_share"] if p["diaphragm_share"] >= 0 else None
             self.shares = cavity_shares(scenario.posture, share)
@@ -124,9 +146,10 @@ class Fem(Method):
             tether = hilum_tether(mesh, lung_anatomy(mesh), mu, p["tether"]) if p["tether"] > 0 else None
             self.held = None if tether is not None else fixed
             self.solution = solve_sliding(self.tet, young, p["poisson"], self.cavity, self.held, order=p["order"],
-                                          tether=tether)
+                                          tether=tether, **solver)
         else:
-            self.solution = solve_traction(self.tet, young, p["poisson"], UNIT_PRESSURE, fixed, order=p["order"])
+            self.solution = solve_traction(self.tet, young, p["poisson"], UNIT_PRESSURE, fixed, order=p["order"],
+                                           **solver)
         self.solve_s = time.perf_counter() - t0
         self.young = young
         surface = self.solution.displacement[: solid.n_vertices]
@@ -143,6 +166,7 @@ class Fem(Method):
         out = {"n_tets": int(len(self.tet.tets)), "coarse_tet_mesh": self.coarse, "n_dofs": sol.n_dofs,
                "min_dihedral_deg": self.tet.min_dihedral_deg, "linear_solver": sol.solver,
                "solver_iterations": sol.iterations, "tet_mesh_s": self.mesh_s, "solve_s": self.solve_s,
+               "solver_s": sol.linear_solve_s,
                # traction: per unit pressure (1e-4 MPa); cavity: per unit s of the cavity's motion
                "volume_per_unit_load_ml": self.motion.control.rate / 1000.0}
         if self.params["loading"] == "cavity":
@@ -158,6 +182,18 @@ class Fem(Method):
 
         m = self.motion
         return precombined_update, (m.rest, m.velocity, 0.5), len(m.rest)
+
+
+def _cuda_missing(device: str) -> str:
+    """Why ``device`` cannot run the AMG-CG here ('' when it can: CuPy and a CUDA device)."""
+    try:
+        import cupy
+
+        if cupy.cuda.runtime.getDeviceCount() > 0:
+            return ""
+    except (ImportError, RuntimeError):  # no CuPy, or CuPy without a CUDA driver
+        pass
+    return f"fem: device={device} needs CuPy and a CUDA GPU, and this machine has none; use device=cpu"
 
 
 def held_hilum(solid, mesh) -> np.ndarray:

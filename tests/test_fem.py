@@ -92,7 +92,8 @@ def test_a_mirrored_mesh_gives_the_mirrored_field(phantom):
 
 
 @pytest.mark.parametrize("bad", [{"poisson": 0.5}, {"young_kpa": -1.0}, {"order": 3}, {"loading": "vacuum"},
-                                 {"loading": "cavity", "constraint": "minimal"}])
+                                 {"loading": "cavity", "constraint": "minimal"}, {"device": "gpu"},
+                                 {"device": "cuda:0", "linear_solver": "direct"}, {"linear_solver": "lu"}])
 def test_out_of_range_parameters_are_refused(bad):
     from lungbench.core.errors import UserError
 
@@ -143,3 +144,43 @@ def test_the_sliding_solve_agrees_between_amg_cg_and_the_direct_solver(phantom, 
     amg = elasticity.solve_sliding(tet, young, 0.4, cavity, held, tol=1e-12)
     assert direct.solver == "direct" and amg.solver == "pyamg-cg" and amg.iterations < 100
     np.testing.assert_allclose(amg.displacement, direct.displacement, atol=1e-8 * np.abs(direct.displacement).max())
+
+
+@pytest.mark.parametrize("loading", ["cavity", "traction"])
+def test_the_portable_amg_cg_agrees_with_the_direct_solve(phantom, loading):
+    """linear_solver=amg is the V-cycle that runs on a GPU through CuPy; here on the host
+    (NumPy/SciPy), against SuperLU, in the sliding (rotated dofs) and traction solves."""
+    mesh = phantom("anatomical:400")
+    runs = {}
+    for solver in ("direct", "amg"):
+        m = registry.create("fem", loading=loading, linear_solver=solver)
+        m.prepare(mesh, scenarios.get("upright"))
+        runs[solver] = m
+    direct, amg = runs["direct"].solution, runs["amg"].solution
+    assert direct.solver == "direct" and amg.solver == "amg-cg@cpu"
+    assert 1 < amg.iterations < 100, amg.iterations  # the rigid modes as near-null space keep it short
+    scale = np.abs(direct.displacement).max()
+    np.testing.assert_allclose(amg.displacement, direct.displacement, atol=1e-8 * scale)
+
+
+def test_amg_cg_on_a_p2_traction_solve_agrees_with_the_direct_solve():
+    V, F = sphere_surface(120, 10.0)
+    tet = tet_mesh(V, F)
+    young = np.full(len(tet.tets), 3e-3)
+    direct = solve_traction(tet, young, 0.4, 1e-4, order=2, linear_solver="direct")
+    amg = solve_traction(tet, young, 0.4, 1e-4, order=2, linear_solver="amg")
+    np.testing.assert_allclose(amg.displacement, direct.displacement, atol=1e-8 * np.abs(direct.displacement).max())
+
+
+def test_fem_on_a_missing_gpu_is_skipped_with_a_reason(phantom):
+    try:
+        import cupy
+
+        has_gpu = cupy.cuda.runtime.getDeviceCount() > 0
+    except (ImportError, RuntimeError):
+        has_gpu = False
+    m = registry.create("fem", device="cuda:0")
+    skip, reason = m.skip(phantom("phantom:255"), scenarios.get("upright"))
+    assert skip is (not has_gpu)
+    if not has_gpu:
+        assert "device=cpu" in reason

@@ -1,4 +1,5 @@
-"""Algebraic-multigrid-preconditioned CG for the shot system, on the host or on a GPU.
+"""Algebraic-multigrid-preconditioned CG on the host or on a GPU: the shot system, and any SPD
+system with a known near-null space (the elasticity solves of ``fem`` and the cavity reference).
 
 The normalized reading's system ``(I - Eᵀ)·shot = f`` is similar to the symmetric positive
 definite ``K = I - T⁻¹EᵀT`` (:func:`lungbench.numerics.shooting.symmetrized_system`). As ρ → 1
@@ -12,7 +13,10 @@ about flat from 255 to millions of vertices and as ρ → 1.
   smoothing, so the same V-cycle runs with NumPy/SciPy or with CuPy on a device: every level is
   an SpMV, a diagonal scaling and a few vector updates; the coarsest level is a dense
   Cholesky solve.
-* :class:`ShotHierarchy` is reused across frames (the shot is solved once per prepare) and
+* :class:`AmgHierarchy` takes an optional near-null space ``B`` (the rigid-body modes of an
+  elasticity problem; the constant vector by default) and :func:`pcg` stops on the relative
+  residual, so the same hierarchy and cycle serve the elasticity solves (:mod:`.elasticity`).
+* The shot's hierarchy is reused across frames (the shot is solved once per prepare) and
   across scenarios of the same mesh: a hierarchy built for one strain field still
   preconditions the K of another (a nearby SPD operator) — CG stays exact, only the
   iteration count may change.
@@ -60,14 +64,15 @@ class _Level:
     R: object = None  # restriction (Pᵀ)
 
 
-class ShotHierarchy:
+class AmgHierarchy:
     """A smoothed-aggregation V-cycle for an SPD matrix ``K``, runnable on ``device``.
 
     Parameters: ``K`` ``(n, n)`` SPD CSR; ``device`` ``cpu`` (NumPy/SciPy) or ``cuda[:N]``
-    (CuPy); ``sweeps`` Jacobi pre- and post-smoothing sweeps per level.
+    (CuPy); ``sweeps`` Jacobi pre- and post-smoothing sweeps per level; ``near_null`` ``(n, k)``
+    the near-null space the aggregates must represent (None: the constant vector).
     """
 
-    def __init__(self, K: sp.csr_matrix, device: str = "cpu", sweeps: int = 2):
+    def __init__(self, K: sp.csr_matrix, device: str = "cpu", sweeps: int = 2, near_null: np.ndarray | None = None):
         import pyamg
 
         t0 = time.perf_counter()
@@ -77,7 +82,7 @@ class ShotHierarchy:
         # (so the same cycle runs on a device), and the prolongation smoother's weight comes from
         # a local (Gershgorin-type) bound instead of an eigenvalue estimate per level
         ml = pyamg.smoothed_aggregation_solver(
-            K.tocsr(), symmetry="symmetric", strength="symmetric", max_coarse=MAX_COARSE,
+            K.tocsr(), B=near_null, symmetry="symmetric", strength="symmetric", max_coarse=MAX_COARSE,
             smooth=("jacobi", {"omega": SMOOTHER_OMEGA, "weighting": "local"}),
             presmoother=None, postsmoother=None, improve_candidates=None, keep=False,
         )
@@ -88,10 +93,10 @@ class ShotHierarchy:
             A = lev.A.tocsr()
             d = A.diagonal()
             lam = _lambda_max_jacobi(A, d)
-            level = _Level(self._put(A), self.xp.asarray(SMOOTHER_OMEGA / (lam * d)))
+            level = _Level(self.put(A), self.xp.asarray(SMOOTHER_OMEGA / (lam * d)))
             if k + 1 < len(ml.levels):
-                level.P = self._put(lev.P.tocsr())
-                level.R = self._put(lev.P.T.tocsr())
+                level.P = self.put(lev.P.tocsr())
+                level.R = self.put(lev.P.T.tocsr())
             self.levels.append(level)
         coarse = ml.levels[-1].A.toarray()
         self.coarse_factor = sla.cho_factor(coarse, lower=True)
@@ -101,7 +106,8 @@ class ShotHierarchy:
                                self.xp.asarray(sla.cho_solve(self.coarse_factor, np.eye(len(coarse)))))
         self.setup_s = time.perf_counter() - t0
 
-    def _put(self, M: sp.csr_matrix):
+    def put(self, M: sp.csr_matrix):
+        """``M`` as a sparse matrix on this hierarchy's device."""
         if self.xp is np:
             return M
         return self.xsp.csr_matrix(M)
@@ -149,38 +155,79 @@ class AmgSolve:
     seconds: float  # the PCG iterations on the device (hierarchy built before the timer)
 
 
-def pcg_shot(hierarchy: ShotHierarchy, K, t: np.ndarray, E: sp.csr_matrix, force: float = 1.0,
-             tol: float = 1e-6, max_iterations: int = 500) -> AmgSolve:
-    """Preconditioned CG on ``K x = f/t`` (``shot = t·x``), stopping on the shooting residual
-    ``max|f + Eᵀ shot − shot| / f ≤ tol``, evaluated on the device each iteration as
-    ``max|t · (f/t − K x)| / f`` (the same quantity, since ``I − Eᵀ = T K T⁻¹``)."""
+def _sync(xp) -> None:
+    if xp is not np:
+        xp.cuda.Device().synchronize()
+
+
+def _pcg_loop(hierarchy: AmgHierarchy, A, b, converged, max_iterations: int):
+    """Preconditioned CG on the device arrays ``A x = b`` from x = 0, until ``converged(r)``;
+    ``(x, iterations)`` on the device."""
     xp = hierarchy.xp
-    Kd = hierarchy.levels[0].A if K is None else hierarchy._put(K)
-    td = xp.asarray(t)
-    b = xp.asarray(np.full(len(t), float(force)) / t)
-    sync = (lambda: None) if xp is np else (lambda: xp.cuda.Device().synchronize())
-    sync()
-    t0 = time.perf_counter()
     x = xp.zeros_like(b)
     r = b.copy()
     z = hierarchy.vcycle(r)
     p = z.copy()
     rz = float(r @ z)
-    iterations, residual = 0, 1.0
+    iterations = 0
     while iterations < max_iterations:
-        q = Kd @ p
+        q = A @ p
         alpha = rz / float(p @ q)
         x += alpha * p
         r -= alpha * q
         iterations += 1
-        residual = float(xp.abs(td * r).max()) / force
-        if residual <= 0.5 * tol:  # margin for the drift of the recursive residual
+        if converged(r):
             break
         z = hierarchy.vcycle(r)
         rz_new = float(r @ z)
         p = z + (rz_new / rz) * p
         rz = rz_new
-    sync()
+    return x, iterations
+
+
+@dataclass
+class PcgSolve:
+    x: np.ndarray
+    iterations: int
+    residual: float  # ‖b − A x‖ / ‖b‖, recomputed on the host
+    seconds: float  # the PCG iterations on the device (hierarchy built before the timer)
+
+
+def pcg(hierarchy: AmgHierarchy, A: sp.csr_matrix, b: np.ndarray, tol: float = 1e-10,
+        max_iterations: int = 2000) -> PcgSolve:
+    """``A x = b`` (SPD, the hierarchy's matrix or one near it) by AMG-preconditioned CG on the
+    hierarchy's device, to the relative residual ``‖b − A x‖₂ / ‖b‖₂ ≤ tol``."""
+    xp = hierarchy.xp
+    Ad = hierarchy.put(A)
+    bd = xp.asarray(b)
+    target = 0.5 * tol * float(xp.linalg.norm(bd))  # margin for the drift of the recursive residual
+    _sync(xp)
+    t0 = time.perf_counter()
+    x, iterations = _pcg_loop(hierarchy, Ad, bd, lambda r: float(xp.linalg.norm(r)) <= target, max_iterations)
+    _sync(xp)
+    seconds = time.perf_counter() - t0
+    x = x if xp is np else xp.asnumpy(x)
+    norm_b = float(np.linalg.norm(b))
+    residual = float(np.linalg.norm(b - A @ x) / norm_b) if norm_b > 0 else 0.0
+    if residual > tol:
+        raise NumericalFailure(f"AMG-CG did not reach tol={tol} in {iterations} iterations (residual {residual:.2e})")
+    return PcgSolve(x, iterations, residual, seconds)
+
+
+def pcg_shot(hierarchy: AmgHierarchy, K, t: np.ndarray, E: sp.csr_matrix, force: float = 1.0,
+             tol: float = 1e-6, max_iterations: int = 500) -> AmgSolve:
+    """Preconditioned CG on ``K x = f/t`` (``shot = t·x``), stopping on the shooting residual
+    ``max|f + Eᵀ shot − shot| / f ≤ tol``, evaluated on the device each iteration as
+    ``max|t · (f/t − K x)| / f`` (the same quantity, since ``I − Eᵀ = T K T⁻¹``)."""
+    xp = hierarchy.xp
+    Kd = hierarchy.levels[0].A if K is None else hierarchy.put(K)
+    td = xp.asarray(t)
+    b = xp.asarray(np.full(len(t), float(force)) / t)
+    limit = 0.5 * tol * force  # margin for the drift of the recursive residual
+    _sync(xp)
+    t0 = time.perf_counter()
+    x, iterations = _pcg_loop(hierarchy, Kd, b, lambda r: float(xp.abs(td * r).max()) <= limit, max_iterations)
+    _sync(xp)
     seconds = time.perf_counter() - t0
     shot = t * (x if xp is np else xp.asnumpy(x))
     true_residual = float(np.abs(force + E.T @ shot - shot).max() / force)
@@ -190,7 +237,7 @@ def pcg_shot(hierarchy: ShotHierarchy, K, t: np.ndarray, E: sp.csr_matrix, force
 
 
 #: hierarchies by (adjacency content, ρ, device): reused across frames and scenarios of a mesh
-_HIERARCHIES: dict[tuple, ShotHierarchy] = {}
+_HIERARCHIES: dict[tuple, AmgHierarchy] = {}
 _MAX_CACHED = 4
 
 
@@ -202,7 +249,7 @@ def _pattern_key(adjacency: sp.csr_matrix, rho: float, device: str) -> tuple:
     return (h.hexdigest(), float(np.round(rho, 14)), device)
 
 
-def hierarchy_for(K: sp.csr_matrix, adjacency: sp.csr_matrix, rho: float, device: str = "cpu") -> tuple[ShotHierarchy, bool]:
+def hierarchy_for(K: sp.csr_matrix, adjacency: sp.csr_matrix, rho: float, device: str = "cpu") -> tuple[AmgHierarchy, bool]:
     """The cached hierarchy of this mesh and ρ on ``device`` (built from ``K`` if none yet);
     ``(hierarchy, reused)``."""
     key = _pattern_key(adjacency, rho, device)
@@ -210,7 +257,7 @@ def hierarchy_for(K: sp.csr_matrix, adjacency: sp.csr_matrix, rho: float, device
         return _HIERARCHIES[key], True
     while len(_HIERARCHIES) >= _MAX_CACHED:
         _HIERARCHIES.pop(next(iter(_HIERARCHIES)))
-    _HIERARCHIES[key] = ShotHierarchy(K, device=device)
+    _HIERARCHIES[key] = AmgHierarchy(K, device=device)
     return _HIERARCHIES[key], False
 
 

@@ -9,8 +9,11 @@ Units mm and MPa (N/mm²); displacements in mm.
   outward traction ``p·n`` on the boundary, and rigid motion removed either by fixing nodes
   (``fixed``) or by minimal constraints (3-2-1 supports, then the rigid part projected out, so
   that a self-equilibrated load gives the solution with zero mean translation and rotation).
-  One-point (P1) / exact-order quadrature; pyamg smoothed-aggregation CG with the rigid-body
-  modes as near-null space for large systems, SuperLU for small ones.
+  One-point (P1) / exact-order quadrature. The linear solver (``linear_solver``): ``auto`` —
+  SuperLU for small systems, pyamg's smoothed-aggregation CG with the rigid-body modes as
+  near-null space for large ones; ``direct`` — SuperLU; ``amg`` — the same smoothed aggregation
+  as a portable V-cycle (:class:`lungbench.numerics.amg.AmgHierarchy`: hierarchy built on the
+  host, CG and V-cycles on ``device``, ``cpu`` or ``cuda[:N]`` through CuPy).
 * :func:`solve_sliding` — the same elasticity driven by a moving cavity with frictionless
   sliding: on every boundary dof location the normal displacement is prescribed,
   ``u·n = u_cavity·n``, the tangential motion is free, and the ``held`` nodes are fixed. Each
@@ -23,6 +26,7 @@ Units mm and MPa (N/mm²); displacements in mm.
 from __future__ import annotations
 
 import hashlib
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +38,8 @@ from lungbench.core.errors import MeshError, NumericalFailure
 from lungbench.core.files import atomic_savez, read_checked_npz, user_cache_dir
 
 DIRECT_MAX_DOFS = 5_000
+#: the linear solvers of the elasticity solves (``auto``: direct up to DIRECT_MAX_DOFS, pyamg above)
+LINEAR_SOLVERS = ("auto", "direct", "amg")
 
 
 @dataclass
@@ -160,6 +166,7 @@ class Solution:
     boundary_normals: np.ndarray | None = None
     boundary_displacement: np.ndarray | None = None
     constraint_residual: float = 0.0
+    linear_solve_s: float = 0.0  # the linear solve alone (amg: its PCG iterations on the device)
 
 
 def _assemble(tet: TetMesh, young: np.ndarray, poisson: float, order: int):
@@ -203,10 +210,22 @@ def _dof_rigid_modes(basis) -> np.ndarray:
     return B
 
 
-def _solve_free(A, b, B, tol: float):
-    """SuperLU for small systems, pyamg smoothed-aggregation CG (near-null space ``B``) else."""
-    if A.shape[0] <= DIRECT_MAX_DOFS:
-        return spla.spsolve(A.tocsc(), b), 1, "direct"
+def _solve_free(A, b, B, tol: float, linear_solver: str = "auto", device: str = "cpu"):
+    """``(x, iterations, solver label, seconds of the solve)`` of the condensed SPD system.
+
+    ``auto``: SuperLU up to DIRECT_MAX_DOFS unknowns, pyamg smoothed-aggregation CG (near-null
+    space ``B``) above; ``direct``: SuperLU; ``amg``: :func:`lungbench.numerics.amg.pcg` on
+    ``device`` (the seconds are then the device's PCG iterations, hierarchy set-up excluded).
+    """
+    t0 = time.perf_counter()
+    if linear_solver == "direct" or (linear_solver == "auto" and A.shape[0] <= DIRECT_MAX_DOFS):
+        return spla.spsolve(A.tocsc(), b), 1, "direct", time.perf_counter() - t0
+    if linear_solver == "amg":
+        from lungbench.numerics import amg
+
+        hierarchy = amg.AmgHierarchy(A, device=device, near_null=B)
+        solve = amg.pcg(hierarchy, A, b, tol=tol)
+        return solve.x, solve.iterations, f"amg-cg@{device}", solve.seconds
     import pyamg
 
     state = np.random.get_state()
@@ -220,16 +239,18 @@ def _solve_free(A, b, B, tol: float):
                         callback=lambda _: count.__setitem__(0, count[0] + 1))
     if info != 0:
         raise NumericalFailure(f"fem: pyamg-preconditioned CG did not converge (info={info})")
-    return sol, count[0], "pyamg-cg"
+    return sol, count[0], "pyamg-cg", time.perf_counter() - t0
 
 
 def solve_traction(tet: TetMesh, young: np.ndarray, poisson: float, pressure: float = 1.0, fixed_nodes=None,
-                   order: int = 1, tol: float = 1e-10, loaded=None) -> Solution:
+                   order: int = 1, tol: float = 1e-10, loaded=None, linear_solver: str = "auto",
+                   device: str = "cpu") -> Solution:
     """Displacement under a uniform outward traction ``pressure·n`` on the boundary.
 
     ``young``: per tetrahedron (MPa). ``fixed_nodes``: node indices held at zero; None for
     minimal constraints with the rigid part projected out. ``loaded``: a function of the
     boundary facets' midpoints ``(3, k)`` choosing the loaded ones (default: all).
+    ``linear_solver``/``device``: see :func:`_solve_free`.
     """
     from skfem import FacetBasis, asm, condense
     from skfem.assembly import LinearForm
@@ -259,14 +280,16 @@ def solve_traction(tet: TetMesh, young: np.ndarray, poisson: float, pressure: fl
         B = np.zeros((K.shape[0], 6))
         B[nodal.T.reshape(-1)] = rigid_modes(tet.nodes)
         B = B[free]
-    x[free], iterations, solver = _solve_free(A, b, B, tol)
+    elif linear_solver == "amg":  # P2: the rigid modes at every dof location
+        B = _dof_rigid_modes(basis)[free]
+    x[free], iterations, solver, seconds = _solve_free(A, b, B, tol, linear_solver, device)
     u = x[nodal].T
     if fixed_nodes is None:
         R = rigid_modes(tet.nodes)
         flat = u.reshape(-1)
         flat = flat - R @ np.linalg.solve(R.T @ R, R.T @ flat)
         u = flat.reshape(-1, 3)
-    return Solution(u, iterations, solver, int(A.shape[0]))
+    return Solution(u, iterations, solver, int(A.shape[0]), linear_solve_s=seconds)
 
 
 @dataclass
@@ -407,7 +430,8 @@ def _tangential_springs(mesh, element, order: int, tether):
 
 
 def solve_sliding(tet: TetMesh, young: np.ndarray, poisson: float, cavity, held_nodes=None, held_displacement=None,
-                  order: int = 1, tol: float = 1e-10, crease_deg: float | None = 45.0, tether=None) -> Solution:
+                  order: int = 1, tol: float = 1e-10, crease_deg: float | None = 45.0, tether=None,
+                  linear_solver: str = "auto", device: str = "cpu") -> Solution:
     """Displacement of a solid that follows a moving cavity and slides along it without friction.
 
     ``cavity(points (k, 3), normals (k, 3)) -> (k, 3)``: the cavity wall's displacement at
@@ -419,7 +443,8 @@ def solve_sliding(tet: TetMesh, young: np.ndarray, poisson: float, cavity, held_
     unit area (MPa/mm) resisting the tangential motion of the boundary, ``t = −k(x)·u_t`` (a
     smooth hold, without the sharp edge of a held patch inside a frictionless surface). ``young``
     per tetrahedron (MPa). Without held nodes or a tether the solid must not be free to slide
-    rigidly along the cavity (a sphere can rotate).
+    rigidly along the cavity (a sphere can rotate). ``linear_solver``/``device``: see
+    :func:`_solve_free`.
     """
     from skfem import condense
 
@@ -455,11 +480,11 @@ def solve_sliding(tet: TetMesh, young: np.ndarray, poisson: float, cavity, held_
     D = np.concatenate([dofs[constrained], held_dofs])
     A, b, _, free = condense(Kt, np.zeros(n), D=D, x=x)
     B = (T.T @ _dof_rigid_modes(basis))[free]
-    x[free], iterations, solver = _solve_free(A, b, B, tol)
+    x[free], iterations, solver, seconds = _solve_free(A, b, B, tol, linear_solver, device)
     u_all = T @ x
     boundary_u = u_all[frames.dofs]
     # the miss of every prescribed component, computed back in the global frame
     miss = np.einsum("kij,ki->kj", Q, boundary_u[~held]) - prescribed
     residual = float(np.abs(miss[constrained]).max()) if constrained.any() else 0.0
     return Solution(u_all[basis.nodal_dofs].T, iterations, solver, int(A.shape[0]), frames.points, frames.normals,
-                    boundary_u, residual)
+                    boundary_u, residual, linear_solve_s=seconds)
