@@ -93,33 +93,49 @@ def _lattice_points(start: int, stop: int, n: int) -> np.ndarray:
 
 def _band_faces(n: int, core: tuple[int, int], margin: int) -> np.ndarray:
     """The hull faces whose smallest vertex index lies in ``core``, from the hull of the band
-    ``core`` widened by ``margin`` points on each side (the points are ordered by height)."""
+    ``core`` widened by ``margin`` points on each side (the points are ordered by height), in
+    canonical order and turned outward (see :func:`_hull_faces`)."""
     lo, hi = max(0, core[0] - margin), min(n, core[1] + margin)
-    faces = ConvexHull(_lattice_points(lo, hi, n)).simplices.astype(np.int64) + lo
-    first = faces.min(axis=1)
-    return faces[(first >= core[0]) & (first < core[1])]
+    points = _lattice_points(lo, hi, n)
+    faces = ConvexHull(points).simplices.astype(np.int64)
+    first = faces.min(axis=1) + lo
+    faces = _canonical(faces[(first >= core[0]) & (first < core[1])])
+    return _outward(points, faces) + lo
 
 
 def _is_closed_manifold(faces: np.ndarray, n: int) -> bool:
     """``2n − 4`` faces, every edge in exactly two of them, every vertex used (a sphere)."""
-    if len(faces) != 2 * n - 4 or len(np.unique(faces)) != n:
+    if len(faces) != 2 * n - 4 or faces.min() < 0 or faces.max() >= n:
         return False
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)
-    return bool(np.all(counts == 2))
+    if not np.all(np.bincount(faces.reshape(-1), minlength=n)):
+        return False
+    keys = np.empty((3, len(faces)), dtype=np.int64)  # each edge as min·n + max
+    for j in range(3):
+        a, b = faces[:, j], faces[:, (j + 1) % 3]
+        np.add(np.minimum(a, b) * n, np.maximum(a, b), out=keys[j])
+    keys = np.sort(keys.reshape(-1))
+    pairs = keys.reshape(-1, 2)  # in two faces each: equal pairs, strictly increasing between pairs
+    return bool(np.array_equal(pairs[:, 0], pairs[:, 1]) and np.all(pairs[1:, 0] > pairs[:-1, 0]))
 
 
 def _hull_faces(n: int) -> np.ndarray:
-    """The convex hull of the n-point lattice. From ``_BANDED_FROM`` points on, the sphere is cut
-    into height bands hulled in parallel processes (qhull holds the GIL): on the sphere a hull face is fixed by the
-    points near it (its circumscribed cap is empty), so a band widened by 6 point spacings
-    gives the true faces away from its cut; each face is kept by the band holding its smallest
-    index. The result is checked to be a closed manifold of ``2n − 4`` faces, else the whole
-    sphere is hulled at once; either way the faces come in one canonical order, so the mesh does
-    not depend on the machine's core count."""
+    """The outward faces of the convex hull of the n-point lattice. From ``_BANDED_FROM`` points
+    on, the sphere is cut into height bands hulled in parallel processes (qhull holds the GIL):
+    on the sphere a hull face is fixed by the points near it (its circumscribed cap is empty),
+    so a band widened by 6 point spacings gives the true faces away from its cut; each face is
+    kept by the band holding its smallest index, and each band puts its faces in canonical
+    order and turns them outward, so the bands' faces concatenated are in the global canonical
+    order. The result is checked to be a closed manifold of ``2n − 4`` faces, else the whole
+    sphere is hulled at once; either way the faces come in one order, so the mesh does not
+    depend on the machine's core count."""
     if n < _BANDED_FROM:
-        return ConvexHull(fibonacci_sphere(n)).simplices.astype(np.int64)
-    return _canonical(_banded_hull(n))
+        u = fibonacci_sphere(n)
+        return _outward(u, ConvexHull(u).simplices.astype(np.int64))
+    faces = _banded_hull(n)
+    if _is_closed_manifold(faces, n):
+        return faces
+    u = fibonacci_sphere(n)
+    return _outward(u, _canonical(ConvexHull(u).simplices.astype(np.int64)))
 
 
 def _canonical(faces: np.ndarray) -> np.ndarray:
@@ -129,6 +145,14 @@ def _canonical(faces: np.ndarray) -> np.ndarray:
     rows = np.arange(len(faces))[:, None]
     faces = faces[rows, (shift[:, None] + np.arange(3)) % 3]
     return faces[np.lexsort((faces[:, 2], faces[:, 1], faces[:, 0]))]
+
+
+def _outward(u: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``faces`` (indices into the unit vectors ``u``) with the inward ones reversed, in place."""
+    a, b, c = u[faces[:, 0]], u[faces[:, 1]], u[faces[:, 2]]
+    inward = np.einsum("ij,ij->i", np.cross(b - a, c - a), a + b + c) < 0
+    faces[inward] = faces[inward][:, ::-1]
+    return faces
 
 
 def _banded_hull(n: int) -> np.ndarray:
@@ -144,20 +168,12 @@ def _banded_hull(n: int) -> np.ndarray:
     jobs = [(n, (int(a), int(b)), margin) for a, b in zip(edges[:-1], edges[1:])]
     # fork: the children only run NumPy and qhull, and a spawned child would re-import the user's script
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
-        faces = np.concatenate(list(pool.map(_band_faces, *zip(*jobs))))
-    if _is_closed_manifold(faces, n):
-        return faces
-    return ConvexHull(fibonacci_sphere(n)).simplices.astype(np.int64)
+        return np.concatenate(list(pool.map(_band_faces, *zip(*jobs))))
 
 
 def sphere_triangulation(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit vectors ``(n, 3)`` and outward faces ``(2n-4, 3)`` of the Fibonacci sphere."""
-    u = fibonacci_sphere(n)
-    faces = _hull_faces(n)
-    a, b, c = u[faces[:, 0]], u[faces[:, 1]], u[faces[:, 2]]
-    inward = np.einsum("ij,ij->i", np.cross(b - a, c - a), a + b + c) < 0
-    faces[inward] = faces[inward][:, ::-1]
-    return u, faces
+    return fibonacci_sphere(n), _hull_faces(n)
 
 
 def centre(side: str) -> np.ndarray:
