@@ -47,6 +47,7 @@ from lungbench.physiology.breathing_mechanics import cavity_shares
 from lungbench.core.errors import MeshError, UserError
 from lungbench.geometry.surface import surface_interpolation
 from lungbench.numerics.linear_motion import LinearMotion
+from lungbench.contract.backends import cupy_device_skip
 from lungbench.contract.method import Method
 from lungbench.physiology.scenario import point_compliance
 from lungbench.contract.registry import register
@@ -93,21 +94,17 @@ class Fem(Method):
             raise UserError(f"fem: tether must be >= 0 (0: the hilum region held fixed); got {p['tether']}")
         if p["diaphragm_share"] > 1.0:
             raise UserError(f"fem: diaphragm_share must be in [0, 1] (negative: the posture's); got {p['diaphragm_share']}")
-        device = str(p["device"])
-        if not (device == "cpu" or device == "cuda" or (device.startswith("cuda:") and device[5:].isdigit())):
-            raise UserError(f"fem: device must be cpu, cuda or cuda:N; got {device!r}")
-        if device != "cpu" and p["linear_solver"] == "direct":
+        if p["device"] != "cpu" and p["linear_solver"] == "direct":
             raise UserError(f"fem: linear_solver=direct runs on the host; use linear_solver=amg (or auto) with "
-                            f"device={device}")
+                            f"device={p['device']}")
         if p["constraint"] == "minimal" and p["loading"] == "cavity":
             raise UserError("fem: loading=cavity holds the hilum (the lung could slide rigidly along its cavity "
                             "otherwise); use constraint=hilum")
 
     def skip(self, mesh, scenario):
-        if self.params["device"] != "cpu":
-            reason = _cuda_missing(self.params["device"])
-            if reason:
-                return True, reason
+        missing, reason = cupy_device_skip(self.name, self.params["device"])
+        if missing:
+            return True, reason
         if mesh.n_vertices > self.params["max_vertices"]:
             return True, (f"fem: {mesh.n_vertices} vertices is above max_vertices={self.params['max_vertices']} "
                           "(tet-meshing and solving that takes too long); raise max_vertices to run it")
@@ -182,18 +179,6 @@ class Fem(Method):
 
         m = self.motion
         return precombined_update, (m.rest, m.velocity, 0.5), len(m.rest)
-
-
-def _cuda_missing(device: str) -> str:
-    """Why ``device`` cannot run the AMG-CG here ('' when it can: CuPy and a CUDA device)."""
-    try:
-        import cupy
-
-        if cupy.cuda.runtime.getDeviceCount() > 0:
-            return ""
-    except (ImportError, RuntimeError):  # no CuPy, or CuPy without a CUDA driver
-        pass
-    return f"fem: device={device} needs CuPy and a CUDA GPU, and this machine has none; use device=cpu"
 
 
 def held_hilum(solid, mesh) -> np.ndarray:

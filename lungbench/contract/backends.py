@@ -1,4 +1,5 @@
-"""The ``backend`` / ``device`` parameter pair shared by the methods with a Warp path."""
+"""The ``backend`` / ``device`` parameter pair shared by the methods with a Warp path, and the
+CUDA check of the methods whose device work runs through CuPy."""
 from __future__ import annotations
 
 from lungbench.core.errors import SkipRun, UserError
@@ -26,3 +27,17 @@ def device_skip(params: dict) -> tuple[bool, str]:
     except SkipRun as reason:
         return True, str(reason)
     return False, ""
+
+
+def cupy_device_skip(method: str, device: str) -> tuple[bool, str]:
+    """``(True, reason)`` when ``device`` is a CUDA device and CuPy or a CUDA GPU is missing here."""
+    if device == "cpu":
+        return False, ""
+    try:
+        import cupy
+
+        if cupy.cuda.runtime.getDeviceCount() > 0:
+            return False, ""
+    except (ImportError, RuntimeError):  # no CuPy, or CuPy without a CUDA driver
+        pass
+    return True, f"{method}: device={device} needs CuPy and a CUDA GPU, and this machine has none; use device=cpu"
