@@ -133,23 +133,28 @@ class Southwell(Method):
         if p["rho_mode"] == "physical":
             rho = shooting.physical_rho(shooting.spacing(mesh, p["weights"]), p["diffusion_mm"])
         paper = p["weights"] == "uniform" and p["force"] == "uniform"
-        if paper:  # the paper's system, as it always was
-            E = shooting.transfer_matrix(mesh.adjacency, strain, rho, p["transfer"])
-            problem = shooting.ShotProblem(E, None, None, rho, p["transfer"], unfolded=E)
+        device_solve = self._on_device and p["solver"] in ("jacobi", "parallel", "cg")
+        if paper and device_solve:  # the kernels gather over the 1-ring: E is never formed
+            problem = None
+            self._spectral_bound = shooting.paper_spectral_radius(strain, rho, p["transfer"])
         else:
-            problem = shooting.shot_problem(mesh, strain, rho, p["transfer"], p["weights"], p["force"])
-        self._spectral_bound = shooting.check_problem(problem)
-        if self._on_device and p["solver"] in ("jacobi", "parallel", "cg"):
+            if paper:  # the paper's system, as it always was
+                E = shooting.transfer_matrix(mesh.adjacency, strain, rho, p["transfer"])
+                problem = shooting.ShotProblem(E, None, None, rho, p["transfer"], unfolded=E)
+            else:
+                problem = shooting.shot_problem(mesh, strain, rho, p["transfer"], p["weights"], p["force"])
+            self._spectral_bound = shooting.check_problem(problem)
+        if device_solve:
             from lungbench.numerics.kernels import southwell_warp
 
             result = southwell_warp.solve(p["solver"], mesh.adjacency, strain, rho, p["transfer"], p["tol"], p["device"],
-                                          problem=None if paper else problem)
+                                          problem=problem)
         else:
             result = shooting.solve(p["solver"], problem.E, strain, mesh.adjacency, tol=p["tol"], reading=p["transfer"],
                                     symmetrizer=problem.symmetrizer)
         self.rho = rho
         self.result = result
-        shot = problem.shot(result.shot)
+        shot = result.shot if problem is None else problem.shot(result.shot)
         self.shot = shot / shot.mean()  # the scale is absorbed by s
         device = p["device"] if self._on_device else None
         warnings = [dirs.fold_warning(p["direction"], mesh, device), valence_warning(p, mesh)]

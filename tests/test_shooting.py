@@ -67,6 +67,29 @@ def test_literal_damped_reading_converges():
     assert np.abs(r.shot - d.shot).max() / d.shot.max() < 1e-7
 
 
+@pytest.mark.parametrize("reading", ["normalized", "literal"])
+def test_paper_spectral_radius_is_the_dense_spectrum(reading):
+    """The bound the device path reports without forming E is the spectral radius itself."""
+    mesh, S, E = _system("phantom:255", "tumour", rho=0.8, reading=reading)
+    radius = max(abs(np.linalg.eigvals(E.toarray())))
+    assert shooting.paper_spectral_radius(S, 0.8, reading) == 0.8
+    assert radius == pytest.approx(0.8, rel=1e-12)
+    assert shooting.check_convergent(E, reading, 0.8) >= radius * (1 - 1e-12)
+
+
+def test_paper_spectral_radius_refuses_as_check_convergent():
+    mesh, S, E = _system("phantom:255", "upright", rho=1.0, reading="literal")
+    with pytest.raises(UserError) as formed:
+        shooting.check_convergent(E, "literal", 1.0)
+    with pytest.raises(UserError) as unformed:
+        shooting.paper_spectral_radius(S, 1.0, "literal")
+    hint = "the undamped literal reading hands on about all of each force"
+    assert hint in str(formed.value) and hint in str(unformed.value)
+    assert "radius of E in [1.0000, 1.0000]" in str(unformed.value)
+    with pytest.raises(UserError, match="finite and > 0"):
+        shooting.paper_spectral_radius(np.r_[S[:-1], 0.0], 0.9)
+
+
 def test_stationary_limit_as_rho_to_one():
     mesh, S, _ = _system("phantom:255", "upright")
     limit = shooting.stationary_shot(mesh.adjacency, S)

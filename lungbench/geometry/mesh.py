@@ -172,6 +172,14 @@ class Mesh:
     def n_components(self) -> int:
         return int(self.components.max()) + 1 if self.n_vertices else 0
 
+    def lung_index(self, label: int):
+        """The vertices of lung (component) ``label``, as an index: ``slice(None)`` when the mesh
+        is one lung, so that ``vertices[mesh.lung_index(0)]`` is a view and not a copy (at 3 M
+        vertices a copy is 72 MB and a tenth of a second)."""
+        if self.n_components == 1:
+            return slice(None)
+        return np.flatnonzero(self.components == label)
+
     @cached_property
     def euler_characteristic(self) -> int:
         return self.n_vertices - len(self.edges) + self.n_faces

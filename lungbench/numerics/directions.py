@@ -8,21 +8,26 @@ import numpy as np
 import scipy.sparse as sp
 
 from lungbench.geometry.mesh import Mesh
+from lungbench.geometry.surface import row_norms
 
 DIRECTIONS = ("paper", "radial", "normal")
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    length = np.linalg.norm(v, axis=1, keepdims=True)
-    return v / np.where(length > 0, length, 1.0)
+    """``v`` with each row scaled to length 1 in place (zero rows stay zero); returns ``v``."""
+    length = row_norms(v)
+    length[length == 0] = 1.0
+    v /= length[:, None]
+    return v
 
 
 def radial(mesh: Mesh) -> np.ndarray:
     """From the centroid of each lung's points to each vertex (the paper scales from O)."""
     out = np.empty_like(mesh.vertices)
     for label in range(mesh.n_components):
-        idx = np.flatnonzero(mesh.components == label)
-        out[idx] = mesh.vertices[idx] - mesh.vertices[idx].mean(axis=0)
+        idx = mesh.lung_index(label)
+        lung = mesh.vertices[idx]
+        out[idx] = lung - lung.mean(axis=0)
     return _unit(out)
 
 

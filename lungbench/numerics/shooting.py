@@ -172,14 +172,36 @@ def check_convergent(E: sp.csr_matrix, reading: str, rho: float, symmetrizer=Non
         return radius
     lo, hi = spectral_radius_bounds(E)
     if lo >= 1.0 or hi >= 1.0:
-        hint = "use transfer=normalized, or damp the literal reading with rho < 1"
-        if reading == "literal" and rho >= 1.0:
-            hint = "the undamped literal reading hands on about all of each force; " + hint
-        raise UserError(
-            f"shooting with transfer={reading}, rho={rho} cannot be shown to converge: spectral "
-            f"radius of E in [{lo:.4f}, {hi:.4f}] is not below 1; {hint}"
-        )
+        _refuse_divergent(reading, rho, lo, hi)
     return hi
+
+
+def _refuse_divergent(reading: str, rho: float, lo: float, hi: float):
+    hint = "use transfer=normalized, or damp the literal reading with rho < 1"
+    if reading == "literal" and rho >= 1.0:
+        hint = "the undamped literal reading hands on about all of each force; " + hint
+    raise UserError(
+        f"shooting with transfer={reading}, rho={rho} cannot be shown to converge: spectral "
+        f"radius of E in [{lo:.4f}, {hi:.4f}] is not below 1; {hint}"
+    )
+
+
+def paper_spectral_radius(strain: np.ndarray, rho: float, reading: str = "normalized") -> float:
+    """ρ(E) of the paper's transfer (:func:`transfer_matrix`) without forming E: ``rho`` exactly.
+
+    E is non-negative; in the normalized reading each row sums to ``rho`` (i hands on the part
+    rho of its force, split among its neighbours), in the literal one each column does (j
+    receives the part rho of what its neighbours' strains weigh), and a non-negative matrix whose
+    rows (or columns) share one sum has that sum as its spectral radius (Perron–Frobenius). The
+    same checks and refusal as :func:`check_convergent` on E."""
+    if reading not in TRANSFERS:
+        raise UserError(f"unknown transfer {reading!r}; valid transfers: {', '.join(TRANSFERS)}")
+    S = np.asarray(strain, dtype=float)
+    if np.any(~np.isfinite(S)) or np.any(S <= 0):
+        raise UserError("the strain (compliance) field must be finite and > 0 at every vertex")
+    if rho >= 1.0:
+        _refuse_divergent(reading, rho, rho, rho)
+    return float(rho)
 
 
 def physical_rho(mean_edge_length: float, diffusion_length: float) -> float:

@@ -14,6 +14,7 @@ import numpy as np
 from lungbench.core.errors import UserError
 from lungbench.geometry.anatomy import LungFrame, lung_anatomy, lung_frame, winding_number
 from lungbench.geometry.mesh import Mesh
+from lungbench.geometry.surface import row_norms
 from lungbench.physiology.strain import GRAVITY, POSTURES, TABLE3, strain_curve  # noqa: F401
 
 
@@ -151,20 +152,21 @@ def compute_fields(mesh: Mesh, scenario: Scenario) -> ScenarioFields:
     height = np.zeros(n)
     centroids = []
     for label in range(mesh.n_components):
-        idx = np.flatnonzero(mesh.components == label)
-        depth = x[idx] @ g  # larger = more dependent
+        idx = mesh.lung_index(label)
+        xl = x[idx]
+        depth = xl @ g  # larger = more dependent
         extent = depth.max() - depth.min()
-        h = (depth.max() - depth) / extent if extent > 0 else np.zeros(len(idx))
+        h = (depth.max() - depth) / extent if extent > 0 else np.zeros(len(xl))
         band = h <= scenario.band_fraction
-        c = x[idx][band].mean(axis=0)
-        d = np.linalg.norm(x[idx] - c, axis=1)
+        c = xl[band].mean(axis=0)
+        d = row_norms(xl - c)
         r[idx] = d / d.max() if d.max() > 0 else 0.0
         height[idx] = h
         centroids.append(c)
     strain = strain_curve(r)
     factor = np.full(n, scenario.compliance_scale)
     for label in range(mesh.n_components) if scenario.modifiers else ():
-        idx = np.flatnonzero(mesh.components == label)
+        idx = mesh.lung_index(label)
         frame = lung_frame(mesh, label)
         for m in scenario.modifiers:
             factor[idx] *= m.apply(x[idx], frame)
