@@ -81,9 +81,16 @@ def _frame_row(mesh, fields, m, target, excursion):
     return row, u
 
 
+#: a field whose spread is at most this part of its size is constant up to rounding
+CONSTANT_SPREAD = 1e-9
+
+
 def _corr(a, b) -> float:
+    """Pearson's correlation, 0 when either field is constant up to rounding (the literal
+    reading's shot is uniform to 1e-15: the correlation of its rounding noise with anything is
+    a number that changes from machine to machine, not a finding)."""
     a, b = np.asarray(a, float), np.asarray(b, float)
-    if np.ptp(a) == 0 or np.ptp(b) == 0:
+    if any(np.ptp(v) <= CONSTANT_SPREAD * np.abs(v).max() for v in (a, b)):
         return 0.0
     return float(np.corrcoef(a, b)[0, 1])
 
@@ -256,9 +263,14 @@ def report(folder: Path, figures: Path) -> str:
     literal = pick(bias, n_vertices=big, kind="irregular", transfer="literal")
     if len(paper_irr) and len(cotan_irr) and len(paper_small):
         p, c, s = paper_irr.iloc[0], cotan_irr.iloc[0], paper_small.iloc[0]
-        literal_text = (f" The literal reading shows no valence bias ({literal.iloc[0].corr_shot_valence:.3f}), but it "
-                        f"does not follow the strain either (shot base/apex {literal.iloc[0].shot_base_apex:.2f}, "
-                        f"against {p.shot_base_apex:.2f} for the normalized one)." if len(literal) else "")
+        literal_text = ""
+        if len(literal):
+            lit = literal.iloc[0]
+            why = ("its shot is uniform up to rounding, so it can follow neither the valence nor the strain"
+                   if lit.corr_shot_valence == 0.0 else
+                   f"its shot correlates {lit.corr_shot_valence:.3f} with valence, but it does not follow the strain")
+            literal_text = (f" The literal reading shows no valence bias: {why} (shot base/apex "
+                            f"{lit.shot_base_apex:.2f}, against {p.shot_base_apex:.2f} for the normalized one).")
         regular = (f" Even the regular `phantom:{big}` (valence {paper_reg.iloc[0].valence_min}–"
                    f"{paper_reg.iloc[0].valence_max}) correlates {paper_reg.iloc[0].corr_shot_valence:.2f} and flips "
                    f"{paper_reg.iloc[0].flipped_peak} triangles there." if len(paper_reg) else "")

@@ -64,3 +64,23 @@ def test_unknown_config_keys_are_listed_with_the_valid_ones(tmp_path):
     p = subprocess.run([sys.executable, "-m", "lungbench", "bench", "--set", "nostudy.x=1", "--out", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "unknown experiment(s) nostudy" in p.stderr and "stiffness" in p.stderr
+
+
+def test_only_into_a_full_bench_keeps_the_other_timings_and_says_where_they_came_from(tmp_path):
+    """`bench --only X` into the folder of a whole bench: the other studies' wall times stay in
+    timings.json, and the metadata names the run they came from."""
+    import json
+
+    from lungbench.core.files import write_json
+    from lungbench.harness.bench import run_bench
+
+    write_json(tmp_path / "metadata.json", {"git_sha": "abc123", "started": "2026-01-01 00:00:00 UTC"})
+    write_json(tmp_path / "timings.json", {"meshes": 61.0, "paper_claims": 47.0})
+    run_bench(tmp_path, smoke=True, only="paper_claims")
+    timings = json.loads((tmp_path / "timings.json").read_text())
+    meta = json.loads((tmp_path / "metadata.json").read_text())
+    assert timings["meshes"] == 61.0 and timings["paper_claims"] != 47.0
+    assert meta["only"] == "paper_claims"
+    assert meta["other_studies_from"] == "git abc123, started 2026-01-01 00:00:00 UTC"
+    run_bench(tmp_path, smoke=True, only="paper_claims")  # a second --only: still the first full run
+    assert json.loads((tmp_path / "metadata.json").read_text())["other_studies_from"] == meta["other_studies_from"]

@@ -175,3 +175,19 @@ def test_warp_kernels_solve_weighted_problems(device, weights, force):
     host = registry.create("southwell", weights=weights, force=force, solver="direct")
     host.prepare(mesh, scenarios.get("upright"))
     np.testing.assert_allclose(m.shot, host.shot, rtol=1e-6)
+
+
+def test_the_literal_shot_is_uniform_so_its_valence_correlation_is_zero_not_rounding_noise():
+    """The literal reading's shot is the constant solution, to rounding: the meshes study reports
+    its correlation with valence as 0 (on any machine), and still measures a real field's."""
+    from lungbench.experiments.meshes import _corr
+
+    mesh = load_mesh("irregular:phantom:1000:1")
+    m = registry.create("southwell", transfer="literal", solver="jacobi")
+    m.prepare(mesh, scenarios.get("upright"))
+    assert np.ptp(m.shot) < 1e-12 * m.shot.max()
+    assert _corr(m.shot, mesh.degree) == 0.0
+    paper = registry.create("southwell", solver="jacobi")
+    paper.prepare(mesh, scenarios.get("upright"))
+    assert _corr(paper.shot, mesh.degree) == pytest.approx(np.corrcoef(paper.shot, mesh.degree)[0, 1], abs=0)
+    assert _corr(paper.shot, mesh.degree) > 0.5

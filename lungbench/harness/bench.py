@@ -9,6 +9,7 @@ bench, rerun, recomputes only what had not finished. The caches live in ``<out>/
 from __future__ import annotations
 
 import inspect
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,6 +115,11 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
         out = out / "gpu"
     out.mkdir(parents=True, exist_ok=True)
     meta = {**metadata(), "smoke": smoke, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+    earlier = _earlier_run(out) if only else None
+    if earlier is not None:  # --only into a folder of a whole bench: the other studies' rows stay
+        meta["only"] = ", ".join(modules)
+        meta["other_studies_from"] = (earlier[0].get("other_studies_from")  # an --only run before this one
+                                      or f"git {earlier[0].get('git_sha', '?')}, started {earlier[0].get('started', '?')}")
     if gpu:
         meta.update(gpu=gpu_name(), gpu_run=True)
     if user_config:
@@ -157,11 +163,25 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
     if reused:
         meta["reused_from_cache"] = ", ".join(reused)
     write_json(out / "metadata.json", meta)
-    write_json(out / "timings.json", timings)
+    write_json(out / "timings.json", timings if earlier is None else {**earlier[1], **timings})
     report = write_report(out)
     if gpu and (parent / "metadata.json").exists():
         report = write_report(parent)  # the main report gains its GPU section
     return BenchResult(report, runs, reused)
+
+
+def _earlier_run(out: Path) -> tuple[dict, dict] | None:
+    """``(metadata, timings)`` of the bench already in ``out`` (None when there is none, or it
+    cannot be read): a ``--only`` rerun keeps the other studies' timings and says where they
+    came from."""
+    try:
+        earlier = json.loads((out / "metadata.json").read_text())
+        timings = json.loads((out / "timings.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(earlier, dict) or not isinstance(timings, dict):
+        return None
+    return earlier, timings
 
 
 def method_cases(smoke: bool = True) -> list[tuple[str, dict]]:
