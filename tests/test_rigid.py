@@ -48,3 +48,16 @@ def test_two_lungs_each_get_their_own_motion(points):
     u[labels == 1] = points[labels == 1] @ _rotation([1, 0, 0], 3.0).T - points[labels == 1]
     np.testing.assert_allclose(without_rigid(points, u, labels), 0.0, atol=1e-9)
     assert np.abs(without_rigid(points, u)).max() > 1.0  # one motion for both cannot fit
+
+
+def test_a_reference_at_rest_up_to_rounding_scores_as_zero_not_as_a_huge_number(points):
+    """Back at the rest volume a quasi-static reference moves by rounding (1e-13 mm): the score
+    against it is inf for a field that moves and 0 for one that does not, on any machine."""
+    rng = np.random.default_rng(3)
+    noise = 1e-13 * rng.standard_normal(points.shape)
+    moved = 3.0 * rng.standard_normal(points.shape)
+    scores = field_comparison(moved, noise, points)
+    assert scores["fem_nrmse"] == np.inf and scores["fem_nrmse_rigid"] == np.inf
+    assert field_comparison(0.5 * noise, noise, points)["fem_nrmse"] == 0.0
+    small = 1e-6 * rng.standard_normal(points.shape)  # a real (if small) displacement still scores
+    assert field_comparison(2.0 * small, small, points)["fem_nrmse"] == pytest.approx(1.0)

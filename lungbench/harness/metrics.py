@@ -105,18 +105,29 @@ def field_comparison(u: np.ndarray, reference: np.ndarray, points: np.ndarray | 
     between the two displacement fields as vectors of all vertices. With the rest ``points``
     (and the lung ``labels``), also ``fem_nrmse_rigid`` and ``fem_angle_rigid_deg``: the same
     after removing from each field its own best-fit rigid motion, per lung
-    (:mod:`lungbench.harness.rigid`), so that where a constraint puts the lung does not count."""
-    out = _compare(u, reference, "")
+    (:mod:`lungbench.harness.rigid`), so that where a constraint puts the lung does not count.
+
+    A field no larger than rounding (``ZERO_FIELD`` times the rest points' spread about their
+    centroid, when the points are given) counts as zero: a reference back at its rest volume
+    moves 1e-13 mm, and dividing by that gave a "score" of 1e13 that changed from machine to
+    machine. Against a zero reference the score is 0 for a zero field and inf for any other."""
+    floor = 0.0 if points is None else ZERO_FIELD * float(np.linalg.norm(points - points.mean(axis=0)))
+    out = _compare(u, reference, "", floor)
     if points is not None:
-        out.update(_compare(without_rigid(points, u, labels), without_rigid(points, reference, labels), "_rigid"))
+        out.update(_compare(without_rigid(points, u, labels), without_rigid(points, reference, labels), "_rigid",
+                            floor))
     return out
 
 
-def _compare(u: np.ndarray, reference: np.ndarray, suffix: str) -> dict:
+#: a displacement field up to this part of the rest shape's size is zero (rounding)
+ZERO_FIELD = 1e-12
+
+
+def _compare(u: np.ndarray, reference: np.ndarray, suffix: str, floor: float = 0.0) -> dict:
     ref_norm = float(np.linalg.norm(reference))
     norm = float(np.linalg.norm(u))
-    if ref_norm == 0.0:
-        return {f"fem_nrmse{suffix}": 0.0 if norm == 0.0 else float("inf"), f"fem_angle{suffix}_deg": 0.0}
+    if ref_norm <= floor:
+        return {f"fem_nrmse{suffix}": 0.0 if norm <= floor else float("inf"), f"fem_angle{suffix}_deg": 0.0}
     cos = float(np.vdot(u, reference)) / (norm * ref_norm) if norm > 0 else 1.0
     return {f"fem_nrmse{suffix}": float(np.linalg.norm(u - reference)) / ref_norm,
             f"fem_angle{suffix}_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))}
