@@ -106,3 +106,16 @@ def test_a_separate_gpu_run_in_old_only_is_named_not_missing(tmp_path):
     _folder(tmp_path / "new", rows=[dict(r) for r in rows])
     p = _cli(tmp_path / "old", tmp_path / "new")
     assert p.returncode == 0 and "not compared: gpu/" in p.stdout, p.stdout
+
+
+def test_converged_residuals_agree_to_rounding_and_a_worse_solve_is_changed(tmp_path):
+    """A solver table whose residuals are all rounding-sized (a direct solve: 1.6e-14 on one CPU,
+    1.8e-14 on another) passes; a residual that grew by more than the floor does not."""
+    rows = [{"solver": "direct", "residual": 1.59872e-14, "iterations": 1},
+            {"solver": "cg", "residual": 5.9817e-11, "iterations": 40}]
+    _folder(tmp_path / "old", rows=rows)
+    _folder(tmp_path / "new", rows=[{**rows[0], "residual": 1.77636e-14}, {**rows[1], "residual": 5.98153e-11}])
+    assert _cli(tmp_path / "old", tmp_path / "new").returncode == 0
+    _folder(tmp_path / "worse", rows=[rows[0], {**rows[1], "residual": 3e-10}])
+    p = _cli(tmp_path / "old", tmp_path / "worse")
+    assert p.returncode == 1 and "residual 5.9817e-11 -> 3e-10" in p.stdout

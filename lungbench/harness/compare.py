@@ -7,7 +7,8 @@ repeats as a last resort. Then:
 
 * a non-timing number must agree within the tolerance: ``|new − old| ≤ tol·(|old| + scale)``,
   ``scale`` being the largest ``|old|`` of that column (so values near zero are judged on the
-  column's scale); text must be equal;
+  column's scale), and a residual (a ``*residual*`` column) to within ``RESIDUAL_FLOOR`` as well
+  (a converged solve's residual is rounding, and differs from CPU to CPU); text must be equal;
 * a timing (a column in seconds: ``*_s``, ``*_ms``, ``*_us``, ``seconds``) is a ratio new/old,
   listed beyond ``factor``; slower beyond ``factor`` is a regression when both folders come from
   the same machine (the CPU model and core count, and the GPU, of their ``metadata.json``), and
@@ -39,6 +40,9 @@ METADATA_COLUMNS = ("git_sha", "python", "platform", "cpu", "cpu_count", "numpy"
                     "pandas", "matplotlib", "scikit-fem", "geomdl", "pyamg", "tetgen", "run_key", "device")
 #: free text that may carry numbers measured in the run
 TEXT_NOT_COMPARED = ("reason", "update_on", "timed")
+#: residuals of converged solves (columns named ``*residual*``, relative or in mm) differ by
+#: rounding from machine to machine; closer than this they agree, whatever their column's scale
+RESIDUAL_FLOOR = 1e-12
 _SECONDS = re.compile(r"(_s|_ms|_us|^seconds)$")
 _RATES = re.compile(r"(fps|speedup|per_second|ratio_to_copy|tb_per_s|_per_point|_slope|frame_ms|substep_ms)")
 #: columns in seconds that are not timings of the work (physical times and steps)
@@ -236,7 +240,8 @@ def _compare_table(name, a, b, result, factor, tolerance, min_seconds):
                     continue
                 s = scale.get(c, 0.0)
                 s = 0.0 if s is None or (isinstance(s, float) and math.isnan(s)) else float(s)
-                if math.isnan(xa) or math.isnan(xb) or abs(xb - xa) > tolerance * (abs(xa) + s):
+                floor = RESIDUAL_FLOOR if "residual" in c else 0.0
+                if math.isnan(xa) or math.isnan(xb) or abs(xb - xa) > max(tolerance * (abs(xa) + s), floor):
                     result.changed.append(f"{where}: {c} {xa:.6g} -> {xb:.6g}")
             elif not (pd.isna(va) and pd.isna(vb)) and str(va) != str(vb):
                 result.changed.append(f"{where}: {c} {va!r} -> {vb!r}")
