@@ -108,13 +108,14 @@ def test_a_separate_gpu_run_in_old_only_is_named_not_missing(tmp_path):
     assert p.returncode == 0 and "not compared: gpu/" in p.stdout, p.stdout
 
 
-def test_converged_residuals_agree_to_rounding_and_a_worse_solve_is_changed(tmp_path):
-    """A solver table whose residuals are all rounding-sized (a direct solve: 1.6e-14 on one CPU,
-    1.8e-14 on another) passes; a residual that grew by more than the floor does not."""
-    rows = [{"solver": "direct", "residual": 1.59872e-14, "iterations": 1},
-            {"solver": "cg", "residual": 5.9817e-11, "iterations": 40}]
+def test_rounding_sized_columns_agree_and_a_worse_solve_is_changed(tmp_path):
+    """Columns that are all rounding (a direct solve's residual: 1.6e-14 on one CPU, 1.8e-14 on
+    another; an exact control's volume error) pass; a residual that grew past 1e-12 does not."""
+    rows = [{"solver": "direct", "residual": 1.59872e-14, "iterations": 1, "max_volume_error": 1.21e-14},
+            {"solver": "cg", "residual": 5.9817e-11, "iterations": 40, "max_volume_error": 9.3e-15}]
     _folder(tmp_path / "old", rows=rows)
-    _folder(tmp_path / "new", rows=[{**rows[0], "residual": 1.77636e-14}, {**rows[1], "residual": 5.98153e-11}])
+    _folder(tmp_path / "new", rows=[{**rows[0], "residual": 1.77636e-14, "max_volume_error": 1.12e-14},
+                                    {**rows[1], "residual": 5.98153e-11}])
     assert _cli(tmp_path / "old", tmp_path / "new").returncode == 0
     _folder(tmp_path / "worse", rows=[rows[0], {**rows[1], "residual": 3e-10}])
     p = _cli(tmp_path / "old", tmp_path / "worse")

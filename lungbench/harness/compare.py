@@ -7,8 +7,8 @@ repeats as a last resort. Then:
 
 * a non-timing number must agree within the tolerance: ``|new − old| ≤ tol·(|old| + scale)``,
   ``scale`` being the largest ``|old|`` of that column (so values near zero are judged on the
-  column's scale), and a residual (a ``*residual*`` column) to within ``RESIDUAL_FLOOR`` as well
-  (a converged solve's residual is rounding, and differs from CPU to CPU); text must be equal;
+  column's scale), or to within :data:`ROUNDING` (1e-12: a column that is all rounding, such as a
+  converged solve's residual, differs by that much from CPU to CPU); text must be equal;
 * a timing (a column in seconds: ``*_s``, ``*_ms``, ``*_us``, ``seconds``) is a ratio new/old,
   listed beyond ``factor``; slower beyond ``factor`` is a regression when both folders come from
   the same machine (the CPU model and core count, and the GPU, of their ``metadata.json``), and
@@ -40,9 +40,10 @@ METADATA_COLUMNS = ("git_sha", "python", "platform", "cpu", "cpu_count", "numpy"
                     "pandas", "matplotlib", "scikit-fem", "geomdl", "pyamg", "tetgen", "run_key", "device")
 #: free text that may carry numbers measured in the run
 TEXT_NOT_COMPARED = ("reason", "update_on", "timed")
-#: residuals of converged solves (columns named ``*residual*``, relative or in mm) differ by
-#: rounding from machine to machine; closer than this they agree, whatever their column's scale
-RESIDUAL_FLOOR = 1e-12
+#: numbers closer than this agree, whatever their column's scale: lungbench's quantities (mm, mL,
+#: seconds, ratios) mean nothing below it, and columns that are all rounding (a converged solve's
+#: residual, the 1e-14 volume error of an exact control) differ by that much from CPU to CPU
+ROUNDING = 1e-12
 _SECONDS = re.compile(r"(_s|_ms|_us|^seconds)$")
 _RATES = re.compile(r"(fps|speedup|per_second|ratio_to_copy|tb_per_s|_per_point|_slope|frame_ms|substep_ms)")
 #: columns in seconds that are not timings of the work (physical times and steps)
@@ -240,8 +241,7 @@ def _compare_table(name, a, b, result, factor, tolerance, min_seconds):
                     continue
                 s = scale.get(c, 0.0)
                 s = 0.0 if s is None or (isinstance(s, float) and math.isnan(s)) else float(s)
-                floor = RESIDUAL_FLOOR if "residual" in c else 0.0
-                if math.isnan(xa) or math.isnan(xb) or abs(xb - xa) > max(tolerance * (abs(xa) + s), floor):
+                if math.isnan(xa) or math.isnan(xb) or abs(xb - xa) > max(tolerance * (abs(xa) + s), ROUNDING):
                     result.changed.append(f"{where}: {c} {xa:.6g} -> {xb:.6g}")
             elif not (pd.isna(va) and pd.isna(vb)) and str(va) != str(vb):
                 result.changed.append(f"{where}: {c} {va!r} -> {vb!r}")
