@@ -101,13 +101,20 @@ FORCES = ("uniform", "strain")
 LAZY_MARGIN = 0.01
 
 
-def transfer_matrix(adjacency: sp.csr_matrix, strain: np.ndarray, rho: float, reading: str = "normalized") -> sp.csr_matrix:
-    """``E`` as CSR ``(n, n)``: ``E[i, j]`` the fraction of i's force handed to neighbour j."""
+def _checked_strain(strain, reading: str = "normalized") -> np.ndarray:
+    """The strain as float, refused (UserError) unless finite and > 0 everywhere, with a known
+    transfer ``reading``."""
     if reading not in TRANSFERS:
         raise UserError(f"unknown transfer {reading!r}; valid transfers: {', '.join(TRANSFERS)}")
     S = np.asarray(strain, dtype=float)
     if np.any(~np.isfinite(S)) or np.any(S <= 0):
         raise UserError("the strain (compliance) field must be finite and > 0 at every vertex")
+    return S
+
+
+def transfer_matrix(adjacency: sp.csr_matrix, strain: np.ndarray, rho: float, reading: str = "normalized") -> sp.csr_matrix:
+    """``E`` as CSR ``(n, n)``: ``E[i, j]`` the fraction of i's force handed to neighbour j."""
+    S = _checked_strain(strain, reading)
     A = adjacency.tocsr()
     sigma = A @ S  # Σ_{k∈N(i)} S_k
     rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
@@ -194,11 +201,7 @@ def paper_spectral_radius(strain: np.ndarray, rho: float, reading: str = "normal
     receives the part rho of what its neighbours' strains weigh), and a non-negative matrix whose
     rows (or columns) share one sum has that sum as its spectral radius (Perron–Frobenius). The
     same checks and refusal as :func:`check_convergent` on E."""
-    if reading not in TRANSFERS:
-        raise UserError(f"unknown transfer {reading!r}; valid transfers: {', '.join(TRANSFERS)}")
-    S = np.asarray(strain, dtype=float)
-    if np.any(~np.isfinite(S)) or np.any(S <= 0):
-        raise UserError("the strain (compliance) field must be finite and > 0 at every vertex")
+    _checked_strain(strain, reading)
     if rho >= 1.0:
         _refuse_divergent(reading, rho, rho, rho)
     return float(rho)
@@ -547,8 +550,7 @@ def shot_problem(mesh, strain: np.ndarray, rho: float, reading: str = "normalize
         return ShotProblem(_fold_force(E, f), None if t is None else t / f, f, rho, reading, weights, force, E)
     if reading != "normalized":
         raise UserError(f"weights={weights} needs transfer=normalized (the literal reading has no mass to weight)")
-    if np.any(~np.isfinite(S)) or np.any(S <= 0):
-        raise UserError("the strain (compliance) field must be finite and > 0 at every vertex")
+    _checked_strain(S)
     if not 0.0 < rho < 1.0:
         raise UserError(f"weights={weights} needs 0 < rho < 1; got rho={rho}")
     area = mesh.vertex_areas
