@@ -120,3 +120,22 @@ def test_rounding_sized_columns_agree_and_a_worse_solve_is_changed(tmp_path):
     _folder(tmp_path / "worse", rows=[rows[0], {**rows[1], "residual": 3e-10}])
     p = _cli(tmp_path / "old", tmp_path / "worse")
     assert p.returncode == 1 and "residual 5.9817e-11 -> 3e-10" in p.stdout
+
+
+def test_a_method_reproducible_to_a_floor_is_judged_to_it(tmp_path):
+    """arap (single-precision rotations in libigl) declares ``reproducible_to`` = 1e-4: its rows
+    agree at 1.3e-5 (two CPUs, measured), a 1e-3 change still fails, and another method's row
+    with the same change fails at the default 1e-6."""
+    from methods.arap import Arap
+
+    assert Arap.reproducible_to == 1e-4
+    rows = [{"method": "arap", "label": "arap[domain=volume]", "upper_third_cc_mm": 0.2},
+            {"method": "southwell", "label": "southwell[rho=0.9]", "upper_third_cc_mm": 0.2}]
+    _folder(tmp_path / "old", rows=rows)
+    _folder(tmp_path / "near", rows=[{**rows[0], "upper_third_cc_mm": 0.2 * (1 + 1.3e-5)}, rows[1]])
+    assert _cli(tmp_path / "old", tmp_path / "near").returncode == 0
+    _folder(tmp_path / "far", rows=[{**rows[0], "upper_third_cc_mm": 0.2 * (1 + 1e-3)}, rows[1]])
+    assert _cli(tmp_path / "old", tmp_path / "far").returncode == 1
+    _folder(tmp_path / "other", rows=[rows[0], {**rows[1], "upper_third_cc_mm": 0.2 * (1 + 1.3e-5)}])
+    p = _cli(tmp_path / "old", tmp_path / "other")
+    assert p.returncode == 1 and "southwell" in p.stdout and "arap" not in p.stdout

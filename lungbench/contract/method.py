@@ -62,6 +62,10 @@ class Method:
     #: exactly at the rest volume, in any frame). True: a dynamic simulation whose frames depend
     #: on the ones before (exact rest only before the first move; lag is measured, not hidden).
     stateful: bool = False
+    #: the relative agreement this method's results keep when its inputs change in the last bits
+    #: (another CPU's rounding in NumPy or BLAS): ``lungbench compare`` judges its rows to this
+    #: where it is looser than the tolerance. None: to the tolerance (double precision throughout).
+    reproducible_to: float | None = None
 
     def __init__(self, **params):
         unknown = set(params) - set(self.parameters)

@@ -8,7 +8,9 @@ repeats as a last resort. Then:
 * a non-timing number must agree within the tolerance: ``|new − old| ≤ tol·(|old| + scale)``,
   ``scale`` being the largest ``|old|`` of that column (so values near zero are judged on the
   column's scale), or to within :data:`ROUNDING` (1e-12: a column that is all rounding, such as a
-  converged solve's residual, differs by that much from CPU to CPU); text must be equal;
+  converged solve's residual, differs by that much from CPU to CPU); a row of a method that
+  reproduces only to a looser floor (``Method.reproducible_to``: ``arap``'s single-precision
+  rotations) is judged to that floor; text must be equal;
 * a timing (a column in seconds: ``*_s``, ``*_ms``, ``*_us``, ``seconds``) is a ratio new/old,
   listed beyond ``factor``; slower beyond ``factor`` is a regression when both folders come from
   the same machine (the CPU model and core count, and the GPU, of their ``metadata.json``), and
@@ -225,6 +227,7 @@ def _compare_table(name, a, b, result, factor, tolerance, min_seconds):
             reason = rb.get("reason", "")
             result.failures.append(f"{where}: {rb['status']}" + (f" ({reason})" if isinstance(reason, str) and reason else ""))
             continue
+        row_tolerance = max(tolerance, method_floor(ra))
         for c in a.columns:
             if c in keys or c in METADATA_COLUMNS or c in TEXT_NOT_COMPARED or is_rate(c):
                 continue
@@ -241,10 +244,25 @@ def _compare_table(name, a, b, result, factor, tolerance, min_seconds):
                     continue
                 s = scale.get(c, 0.0)
                 s = 0.0 if s is None or (isinstance(s, float) and math.isnan(s)) else float(s)
-                if math.isnan(xa) or math.isnan(xb) or abs(xb - xa) > max(tolerance * (abs(xa) + s), ROUNDING):
+                if math.isnan(xa) or math.isnan(xb) or abs(xb - xa) > max(row_tolerance * (abs(xa) + s), ROUNDING):
                     result.changed.append(f"{where}: {c} {xa:.6g} -> {xb:.6g}")
             elif not (pd.isna(va) and pd.isna(vb)) and str(va) != str(vb):
                 result.changed.append(f"{where}: {c} {va!r} -> {vb!r}")
+
+
+def method_floor(row) -> float:
+    """The reproducibility floor (``Method.reproducible_to``) of the method a row comes from,
+    found from its ``method``, ``label`` or ``short_label`` column; 0 when there is none, or the
+    method is not installed here."""
+    from lungbench.contract import registry
+
+    for column in ("method", "label", "short_label"):
+        value = row.get(column)
+        if isinstance(value, str) and value:
+            name = value.split("[", 1)[0]
+            if name in registry.available():
+                return float(registry.get(name).reproducible_to or 0.0)
+    return 0.0
 
 
 def _timing(where, column, va, vb, result, factor, min_seconds):
