@@ -10,6 +10,7 @@ fixed ρ and as ρ → 1.
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -100,7 +101,11 @@ def _run_ladder(cfg, runs, progress, out: Path | None = None) -> list[dict]:
     return rows
 
 
-def _kernel_rows(cfg, progress) -> list[dict]:
+def _kernel_rows(cfg, progress, out: Path) -> list[dict]:
+    """The kernel table, one row a size, rewritten to ``out`` after each size (a run cut short
+    keeps what it measured). Besides the device times, each row has the wall time of each part
+    of its own making (``wall_*_s``: mesh, prepare, update timing, the rivals' set-up and timing),
+    so a slow size says where its time went."""
     from lungbench.contract import registry
     from lungbench.physiology import scenarios
     from lungbench.numerics.kernels.device_timing import time_update
@@ -108,19 +113,39 @@ def _kernel_rows(cfg, progress) -> list[dict]:
 
     rows = []
     for n in cfg["sizes"]:
-        mesh = load_mesh(f"phantom:{n}")
+        wall = _Stopwatch()
+        mesh = wall.part("mesh", load_mesh, f"phantom:{n}")
         method = registry.create("southwell", solver="jacobi", backend="warp", device=cfg["device"])
-        method.prepare(mesh, scenarios.get("upright"))
-        row = time_update(mesh.vertices, method.shot, method.direction, cfg["device"], frames=cfg["kernel_frames"],
-                          repeats=cfg["kernel_repeats"])
-        row.update(_rival_kernels(cfg, mesh, row["precombined_s"]))
+        wall.part("prepare", method.prepare, mesh, scenarios.get("upright"))
+        row = wall.part("update", time_update, mesh.vertices, method.shot, method.direction, cfg["device"],
+                        frames=cfg["kernel_frames"], repeats=cfg["kernel_repeats"])
+        row.update(_rival_kernels(cfg, mesh, row["precombined_s"], wall))
+        row.update(wall.columns())
         rows.append(row)
+        write_table(out, rows)
         if progress is not None:
             progress.update(1)
     return rows
 
 
-def _rival_kernels(cfg, mesh, update_s: float) -> dict:
+class _Stopwatch:
+    """Wall seconds of named parts (``wall_<part>_s`` columns)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    def part(self, name: str, fn, *args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+    def columns(self) -> dict:
+        return {f"wall_{name}_s": s for name, s in self.seconds.items()}
+
+
+def _rival_kernels(cfg, mesh, update_s: float, wall: _Stopwatch) -> dict:
     """The rivals' device kernels at this size, beside the ``southwell`` update of the same run:
     ``nurbs``' per-frame lattice evaluation (the grid and degree of its defaults) and one
     ``mass_spring`` explicit substep of its surface network (a graph of ``substep_graph``
@@ -129,15 +154,18 @@ def _rival_kernels(cfg, mesh, update_s: float) -> dict:
     from lungbench.numerics.kernels.springs_warp import DeviceSprings
     from lungbench.physiology import scenarios
 
-    lattice = registry.create("nurbs").device_lattice(mesh, cfg["device"])
-    nurbs_s = lattice.seconds_per_frame(frames=cfg["kernel_frames"], repeats=cfg["kernel_repeats"])
+    lattice = wall.part("nurbs_setup", registry.create("nurbs").device_lattice, mesh, cfg["device"])
+    nurbs_s = wall.part("nurbs_timing", lattice.seconds_per_frame, frames=cfg["kernel_frames"],
+                        repeats=cfg["kernel_repeats"])
     out = {"nurbs_lattice_s": nurbs_s, "nurbs_ratio_to_update": nurbs_s / update_s}
     if mesh.n_vertices <= cfg["substep_max_vertices"]:
-        system = registry.create("mass_spring", structure="surface").network(mesh, scenarios.get("upright"))
-        springs = DeviceSprings(system, cfg["device"])
+        network = registry.create("mass_spring", structure="surface").network
+        system = wall.part("springs_setup", network, mesh, scenarios.get("upright"))
+        springs = wall.part("springs_setup", DeviceSprings, system, cfg["device"])
         springs.set_controller(mesh.volume, mesh.volume * 1.001, cfg["substep_graph"], 0.0, rest_volume=mesh.volume,
                                compliance=1e9, dt=1e-7, tau_i=0.05, omega_b=1.0)  # the work does not depend on them
-        substep = springs.seconds_per_substep(substeps=cfg["substep_graph"], repeats=cfg["kernel_repeats"] // 4 or 1)
+        substep = wall.part("springs_timing", springs.seconds_per_substep, substeps=cfg["substep_graph"],
+                            repeats=cfg["kernel_repeats"] // 4 or 1)
         out.update(spring_substep_s=substep, substeps_per_s=1.0 / substep, n_springs=len(system.k))
     return out
 
@@ -197,7 +225,7 @@ def run(cfg: dict, out: Path, progress=None, gpu: bool = False) -> None:
         _run_ladder(cfg, _entries(cfg, "runs"), progress, out / "ladder.csv")
         return
     # the device studies first: they are short, and the headline numbers
-    write_table(out / "kernel.csv", _kernel_rows(cfg, progress))
+    _kernel_rows(cfg, progress, out / "kernel.csv")
     _solve_rows(cfg, progress, out / "solve.csv")
     _run_ladder(cfg, _entries(cfg, "gpu_runs"), progress, out / "ladder.csv")
 
@@ -317,7 +345,18 @@ def _kernel_section(kernel_rows) -> list[str]:
         f"{big.ratio_to_copy:.3f}× the same-bytes copy ({big.effective_tb_per_s:.2f} TB/s).",
         "",
         *_rival_kernel_section(k),
+        *_wall_section(k),
     ]
+
+
+def _wall_section(k) -> list[str]:
+    """The wall seconds each kernel row took to make, by part (rows of an older run lack them)."""
+    cols = [c for c in k.columns if c.startswith("wall_") and c.endswith("_s")]
+    if not cols:
+        return []
+    return ["Wall seconds each row of this table took, by part (host set-up included: the mesh, the `southwell` "
+            "prepare, the update timing, the rivals' set-up and timing):", "",
+            k[["n_vertices", *cols]].to_markdown(index=False, floatfmt=".3g"), ""]
 
 
 def _rival_kernel_section(k) -> list[str]:

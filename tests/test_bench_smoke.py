@@ -48,6 +48,9 @@ def test_scaling_gpu_part_runs_on_the_warp_cpu_device(tmp_path):
     kernel = read_table(tmp_path / "kernel.csv")
     assert list(kernel.n_vertices) == [255, 1000]
     assert (kernel.nurbs_lattice_s > 0).all() and (kernel.substeps_per_s > 0).all()  # the rivals' kernels
+    wall = kernel[[c for c in kernel.columns if c.startswith("wall_")]]  # where each row's time went
+    assert {"wall_mesh_s", "wall_prepare_s", "wall_update_s", "wall_nurbs_timing_s", "wall_springs_timing_s"} <= set(wall)
+    assert (wall > 0).all().all()
     text = scaling.report_gpu(tmp_path, tmp_path / "figures", "a test card")
     assert "a test card" in text and "### The shot solve on the GPU" in text
     assert "### The rivals' kernels on the device" in text
