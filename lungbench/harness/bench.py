@@ -148,6 +148,8 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
                                                                        cache_dir=out / "runs", gpu=gpu),
                                       bar, _call(module.steps, configs[name], gpu=gpu))
                 timings[name] = result["seconds"]
+                if gpu:  # GPU runs are rare and often one study at a time: each study names its own run
+                    write_json(folder / "metadata.json", {**meta, "study": name})
                 if result["reused"]:
                     reused.append(name)
                 if s.parallel_runs > before:

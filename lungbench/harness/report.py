@@ -80,10 +80,13 @@ def write_report(folder: Path) -> Path:
         gpu = folder / "gpu"
         if (gpu / "metadata.json").exists():
             gpu_meta = _read_json(gpu / "metadata.json", problems, folder)
-            sections += [f"# GPU runs ({gpu_meta.get('gpu') or 'unknown card'})", "",
+            cards = sorted({(_study_meta(gpu, name, gpu_meta, problems, folder).get("gpu") or "unknown card")
+                            for name in studies.names() if (gpu / name).is_dir() and any((gpu / name).glob("*.csv"))}
+                           or {gpu_meta.get("gpu") or "unknown card"})
+            sections += [f"# GPU runs ({', '.join(cards)})", "",
                          f"From `{gpu.name}/` (`make bench-gpu`, git {gpu_meta.get('git_sha')}, "
-                         f"{gpu_meta.get('cpu_count')}-core `{gpu_meta.get('cpu')}` host); its own report is "
-                         f"[gpu/REPORT.md](gpu/REPORT.md). {gpu_meta.get('note', '')}", ""]
+                         f"{gpu_meta.get('cpu_count')}-core `{gpu_meta.get('cpu')}` host, unless a study names its "
+                         f"own run); its own report is [gpu/REPORT.md](gpu/REPORT.md). {gpu_meta.get('note', '')}", ""]
             sections += _gpu_sections(gpu, figures, gpu_meta, problems, missing)
     parts = [
         "# lungbench report",
@@ -177,6 +180,14 @@ def _section(build, args, name: str, bad: list[str], missing: list[str], title: 
         return None
 
 
+def _study_meta(folder: Path, name: str, meta: dict, problems: list[str], root: Path) -> dict:
+    """The metadata of the run that made study ``name`` of a GPU folder: its own ``metadata.json``
+    (bench --gpu writes one into each study, so tables from different runs, even different
+    cards, can sit side by side and each is named), else the folder's."""
+    own = folder / name / "metadata.json"
+    return _read_json(own, problems, root) if own.exists() else meta
+
+
 def _gpu_sections(folder: Path, figures: Path, meta: dict, problems: list[str], missing: list[str]) -> list[str]:
     parts = []
     root = folder.parent if meta is not None and (folder.parent / "metadata.json").exists() else folder
@@ -186,8 +197,14 @@ def _gpu_sections(folder: Path, figures: Path, meta: dict, problems: list[str], 
         if hasattr(module, "report_gpu") and sub.is_dir() and any(sub.glob("*.csv")):
             bad = unreadable_tables(sub, root)
             problems += bad
-            body = _section(module.report_gpu, (sub, figures, meta.get("gpu") or "unknown card"), f"{name} --gpu",
-                            bad, missing, f"{module.TITLE}, GPU part")
+            run = _study_meta(folder, name, meta, problems, root)
+            card = run.get("gpu") or "unknown card"
+            body = _section(module.report_gpu, (sub, figures, card), f"{name} --gpu", bad, missing,
+                            f"{module.TITLE}, GPU part")
             if body is not None:
-                parts += [f"## {module.TITLE}, GPU part (`{name} --gpu`)", "", body, ""]
+                head = [f"## {module.TITLE}, GPU part (`{name} --gpu`)", ""]
+                if run is not meta:
+                    head += [f"Run: **{card}**, {run.get('cpu_count')}-core `{run.get('cpu')}` host, git "
+                             f"{run.get('git_sha')}, started {run.get('started')}. {run.get('note', '')}".rstrip(), ""]
+                parts += [*head, body, ""]
     return parts

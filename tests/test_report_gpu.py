@@ -1,0 +1,38 @@
+"""The GPU part of the report names the card of the run behind each study (bench --gpu writes a
+``metadata.json`` into each study it ran, so studies of different runs can sit side by side)."""
+import json
+
+import pandas as pd
+
+from lungbench.harness.report import write_report
+
+
+def _solve_rows():
+    rows = []
+    for kind, one_minus in (("fixed", 0.1), ("physical", 1.6e-5)):
+        for solver, its, seconds in (("amg", 30, 0.09), ("warp_cg", 2760, 0.66), ("cupy_cg", 2742, 1.03)):
+            rows.append({"n_vertices": 3_000_000, "rho_mode": kind, "rho": 1 - one_minus, "one_minus_rho": one_minus,
+                         "device": "cuda:0", "solver": solver, "status": "ok", "iterations": its,
+                         "setup_s": 9.0 if solver == "amg" else 0.0, "seconds": seconds, "residual": 3e-7,
+                         "levels": 5 if solver == "amg" else float("nan")})
+    return pd.DataFrame(rows)
+
+
+def test_each_gpu_study_names_the_card_of_its_own_run(tmp_path):
+    results = tmp_path / "results"
+    gpu = results / "gpu"
+    (gpu / "shot_solve").mkdir(parents=True)
+    (results / "metadata.json").write_text(json.dumps({"smoke": False, "git_sha": "cpu-run"}))
+    (gpu / "metadata.json").write_text(json.dumps({"gpu_run": True, "gpu": "Card A", "git_sha": "old"}))
+    _solve_rows().to_csv(gpu / "shot_solve" / "gpu.csv", index=False)
+    write_report(results)
+    text = (results / "REPORT.md").read_text()
+    assert "# GPU runs (Card A)" in text and "on Card A: AMG-CG 90.0 ms" in text and "Run: **" not in text
+    # the same table from another run, on another card: named in its section and in the heading
+    (gpu / "shot_solve" / "metadata.json").write_text(json.dumps({"gpu_run": True, "gpu": "Card B", "git_sha": "new",
+                                                                   "cpu_count": 16, "cpu": "Xeon", "started": "today"}))
+    write_report(results)
+    text = (results / "REPORT.md").read_text()
+    assert "# GPU runs (Card B)" in text  # every study with rows came from Card B's run
+    assert "Run: **Card B**, 16-core `Xeon` host, git new, started today." in text
+    assert "on Card B: AMG-CG 90.0 ms" in text and "Card A" not in text.split("# GPU runs")[1].split("From `gpu/`")[0]
