@@ -21,6 +21,12 @@ def irregular_sphere():
     return decimate(Mesh(100.0 * u, faces, name="sphere:3000"), 1500, seed=4)
 
 
+def _warp_cpu() -> bool:
+    from lungbench.numerics.kernels.warp_runtime import warp
+
+    return warp().is_cpu_available()
+
+
 def _shot(mesh, strain, weights, rho=0.9, force="uniform", solver="direct", mode="fixed", tol=1e-10):
     if mode == "physical":
         rho = shooting.physical_rho(shooting.spacing(mesh, weights), 40.0)
@@ -72,7 +78,9 @@ def test_every_solver_agrees_for_every_weights_and_force(weights, force):
     problem = shooting.shot_problem(mesh, S, 0.9, "normalized", weights, force)
     assert shooting.check_problem(problem) < 1.0
     ref = _shot(mesh, S, weights, force=force, solver="direct")
-    for solver in ("sequential", "parallel", "jacobi", "cg"):
+    # "sequential" is a Warp kernel on the cpu device: left out where Warp has no CPU compiler
+    # (the trimmed Warp of the offline GPU machine); the others are NumPy/SciPy
+    for solver in (("sequential",) if _warp_cpu() else ()) + ("parallel", "jacobi", "cg"):
         shot = _shot(mesh, S, weights, force=force, solver=solver)
         np.testing.assert_allclose(shot, ref, rtol=1e-7, err_msg=solver)
 

@@ -14,6 +14,11 @@ from lungbench.physiology.schedules import Schedule
 
 pytest.importorskip("newton")
 
+import warp as wp  # noqa: E402  (after newton: its warp)
+
+#: the Warp devices present: cpu where Warp has its CPU compiler (CI), cuda where there is a GPU
+DEVICES = (["cpu"] if wp.is_cpu_available() else []) + (["cuda"] if wp.is_cuda_available() else [])
+
 
 def test_lame_parameters_of_a_known_material():
     mu, lam = lame(1.0, 0.25)  # E = 1, ν = 1/4: μ = 0.4, λ = 0.4
@@ -30,11 +35,12 @@ def test_pressure_gradient_gives_each_lungs_volume_and_its_gradient():
     np.testing.assert_allclose(grad, volume_gradient(mesh.vertices, mesh.faces), rtol=1e-12, atol=1e-9)
 
 
-@pytest.fixture(scope="module")
-def breath():
-    """One xpbd run (defaults, cpu) over a quick 1 s tidal breath of the 255-vertex phantom."""
+@pytest.fixture(scope="module", params=DEVICES)
+def breath(request):
+    """One xpbd run (defaults) on each Warp device present, over a quick 1 s tidal breath of the
+    255-vertex phantom."""
     mesh = load_mesh("phantom:255")
-    m = registry.create("xpbd")
+    m = registry.create("xpbd", device=request.param)
     m.compile()
     m.prepare(mesh, scenarios.get("upright"))
     targets = Schedule("sine", period_s=1.0).targets(mesh.volume)  # 11 frames of 0.1 s
@@ -59,19 +65,18 @@ def test_the_volume_follows_the_schedule_with_a_measured_lag(breath):
     assert np.all(np.isfinite(miss))
 
 
-def test_linear_compliance_scales_as_one_over_stiffness():
+@pytest.mark.parametrize("device", DEVICES)
+def test_linear_compliance_scales_as_one_over_stiffness(device):
     mesh = load_mesh("phantom:255")
     out = []
     for stiffness in (1.0, 10.0):
-        m = registry.create("xpbd", stiffness=stiffness)
+        m = registry.create("xpbd", stiffness=stiffness, device=device)
         m.prepare(mesh, scenarios.get("upright"))
         out.append(m.compliance.sum())
     assert out[0] / out[1] == pytest.approx(10.0, rel=1e-9)
 
 
 def test_cuda_is_skipped_with_a_reason_where_there_is_none():
-    import warp as wp
-
     if wp.is_cuda_available():
         pytest.skip("a CUDA device is present")
     m = registry.create("xpbd", device="cuda")
