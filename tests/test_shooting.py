@@ -114,3 +114,16 @@ def test_cg_history_is_optional_and_leaves_the_solve_alone():
     assert plain.history == [] and np.array_equal(plain.shot, traced.shot)
     assert plain.iterations == traced.iterations == len(traced.history) - 1
     assert traced.history[0] == (0, 1.0) and traced.history[-1][1] <= 1e-8
+
+
+def test_sequential_without_a_warp_cpu_compiler_says_what_to_use(monkeypatch):
+    """On a Warp without its CPU compiler (the trimmed offline GPU pack) the sequential solver is
+    refused in one line naming the solvers that work, not with Warp's AttributeError."""
+    from lungbench.numerics.kernels.warp_runtime import warp
+
+    mesh = load_mesh("phantom:255")
+    S = scenarios.get("upright").fields(mesh).compliance
+    E = shooting.transfer_matrix(mesh.adjacency, S, 0.9)
+    monkeypatch.setattr(warp(), "is_cpu_available", lambda: False)
+    with pytest.raises(UserError, match="no CPU compiler.*use solver=jacobi, parallel, cg, amg or direct"):
+        shooting.solve_sequential(E)

@@ -373,7 +373,11 @@ def solve_sequential(E: sp.csr_matrix, force: float = 1.0, tol: float = 1e-8, ma
     increase-key) on Warp's ``cpu`` device; see :mod:`lungbench.numerics.kernels.southwell_sequential`.
     """
     from lungbench.numerics.kernels import southwell_sequential
+    from lungbench.numerics.kernels.warp_runtime import warp
 
+    if not warp().is_cpu_available():
+        raise UserError("solver=sequential is a Warp kernel on the cpu device, and this Warp has no CPU compiler "
+                        "(a trimmed install, such as the offline GPU pack); use solver=jacobi, parallel, cg, amg or direct")
     if max_shots is None:
         max_shots = 2_000_000_000
     southwell_sequential.load()
