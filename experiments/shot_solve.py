@@ -4,9 +4,10 @@ default fixed ρ and at the resolution-independent physical ρ (``rho_mode=physi
 
 Every row is one solve to the shooting tolerance (max unshot / f ≤ ``tol``). The hierarchy
 set-up (``setup_s``, once per mesh and ρ: it is reused across frames and scenarios) and the
-solve (``seconds``) are timed apart. The CPU part runs in ``make bench``; ``make bench-gpu``
-runs the same ladder with the V-cycles on the device (CuPy) next to Warp's CG and CuPy's CG, in
-the same run.
+solve (``seconds``) are timed apart. Each AMG row names its ``cycle``: ``K`` (the K-cycle, the
+host's default) or ``V``, both from the same hierarchy (:mod:`lungbench.numerics.amg`). The CPU
+part runs in ``make bench``; ``make bench-gpu`` runs the same ladder with the cycles on the device
+(CuPy) next to Warp's CG and CuPy's CG, in the same run.
 """
 from __future__ import annotations
 
@@ -64,10 +65,11 @@ def _cpu_rows(cfg: dict, n: int) -> list[dict]:
         t0 = time.perf_counter()
         hierarchy = amg.AmgHierarchy(K)
         setup = time.perf_counter() - t0
-        r = amg.pcg_shot(hierarchy, K, t, E, tol=cfg["tol"])
-        rows.append(_row(n, rho_kind, rho, "host", "amg", status="ok", iterations=r.iterations, setup_s=setup,
-                         seconds=r.seconds, residual=r.residual, levels=hierarchy.n_levels,
-                         operator_complexity=hierarchy.operator_complexity))
+        for cycle in amg.CYCLES:
+            r = amg.pcg_shot(hierarchy, K, t, E, tol=cfg["tol"], cycle=cycle)
+            rows.append(_row(n, rho_kind, rho, "host", "amg", cycle=cycle, status="ok", iterations=r.iterations,
+                             setup_s=setup, seconds=r.seconds, residual=r.residual, levels=hierarchy.n_levels,
+                             operator_complexity=hierarchy.operator_complexity))
         if n > cfg["cg_max_vertices"]:
             rows.append(_row(n, rho_kind, rho, "host", "cg", status="skipped",
                              reason=f"above cg_max_vertices={cfg['cg_max_vertices']}"))
@@ -89,10 +91,11 @@ def _gpu_rows(cfg: dict, n: int, last_cg: dict) -> list[dict]:
         t0 = time.perf_counter()
         hierarchy = amg.AmgHierarchy(K, device=device)
         setup = time.perf_counter() - t0
-        amg.pcg_shot(hierarchy, K, t, E, tol=cfg["tol"])  # warm-up: CuPy's kernels compile on first use
-        r = amg.pcg_shot(hierarchy, K, t, E, tol=cfg["tol"])
-        rows.append(_row(n, rho_kind, rho, device, "amg", status="ok", iterations=r.iterations, setup_s=setup,
-                         seconds=r.seconds, residual=r.residual, levels=hierarchy.n_levels))
+        for cycle in amg.CYCLES:
+            amg.pcg_shot(hierarchy, K, t, E, tol=cfg["tol"], cycle=cycle)  # warm-up: CuPy compiles on first use
+            r = amg.pcg_shot(hierarchy, K, t, E, tol=cfg["tol"], cycle=cycle)
+            rows.append(_row(n, rho_kind, rho, device, "amg", cycle=cycle, status="ok", iterations=r.iterations,
+                             setup_s=setup, seconds=r.seconds, residual=r.residual, levels=hierarchy.n_levels))
         for solver in ("warp_cg", "cupy_cg"):
             predicted = last_cg.get((solver, rho_kind), 0.0) * 4.0  # the next size is about 4x larger
             if predicted > cfg["gpu_cg_max_seconds"]:
@@ -150,13 +153,20 @@ def run(cfg: dict, out: Path, progress=None, gpu: bool = False) -> None:
             progress.update(1)
 
 
+def solver_labels(df: pd.DataFrame) -> pd.Series:
+    """``amg-K`` / ``amg-V`` for the AMG rows (a table of an older run, without a ``cycle``
+    column, ran the V-cycle), the solver's name for the others."""
+    cycle = df["cycle"] if "cycle" in df.columns else pd.Series("V", index=df.index)
+    return df.solver.where(df.solver != "amg", "amg-" + cycle.fillna("V").astype(str))
+
+
 def _plot(df: pd.DataFrame, figures: Path, name: str, title: str) -> str:
     import matplotlib.pyplot as plt
 
     from lungbench.harness.plotting import save
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    ok = df[df.status == "ok"]
+    ok = df[df.status == "ok"].assign(solver=solver_labels(df))
     for (solver, rho_kind), g in ok.groupby(["solver", "rho_mode"]):
         g = g.sort_values("n_vertices")
         style = "-" if rho_kind == "physical" else "--"
@@ -175,25 +185,33 @@ def _plot(df: pd.DataFrame, figures: Path, name: str, title: str) -> str:
 
 
 def _table(df: pd.DataFrame) -> str:
-    cols = [c for c in ("n_vertices", "rho_mode", "one_minus_rho", "solver", "status", "iterations", "setup_s",
+    cols = [c for c in ("n_vertices", "rho_mode", "one_minus_rho", "solver", "cycle", "status", "iterations", "setup_s",
                         "seconds", "residual", "levels") if c in df.columns]
     return df[cols].to_markdown(index=False, floatfmt=".3g")
 
 
 def report(folder: Path, figures: Path) -> str:
     df = read_table(folder / "ladder.csv")
-    amg_rows = df[(df.solver == "amg") & (df.status == "ok")]
-    phys = amg_rows[amg_rows.rho_mode == "physical"].sort_values("n_vertices")
+    labels = solver_labels(df)
     cg = df[(df.solver == "cg") & (df.status == "ok") & (df.rho_mode == "physical")].sort_values("n_vertices")
-    parts = [_plot(df, figures, "shot_solve_cpu.png", "shot solve on the host: AMG-CG against CG (same system, same tol)"), ""]
-    if len(phys):
+    parts = [_plot(df, figures, "shot_solve_cpu.png", "shot solve on the host: AMG-CG (K- and V-cycle) against CG "
+                                                      "(same system, same tol)"), ""]
+    for label, name in (("amg-K", "the K-cycle"), ("amg-V", "the V-cycle")):
+        phys = df[(labels == label) & (df.status == "ok") & (df.rho_mode == "physical")].sort_values("n_vertices")
+        if not len(phys):
+            continue
+        fixed = df[(labels == label) & (df.status == "ok") & (df.rho_mode == "fixed") & (df.n_vertices >= 1000)]
         parts.append(
-            f"At the physical ρ, AMG-CG takes {int(phys.iterations.min())}–{int(phys.iterations.max())} iterations from "
-            f"{int(phys.n_vertices.min()):,} to {int(phys.n_vertices.max()):,} vertices "
-            f"(1 − ρ from {phys.one_minus_rho.max():.1e} down to {phys.one_minus_rho.min():.1e}); plain CG's count grows "
-            f"from {int(cg.iterations.min()) if len(cg) else 0} to {int(cg.iterations.max()) if len(cg) else 0} over the sizes it ran. "
-            f"At {int(phys.n_vertices.iloc[-1]):,} vertices the AMG set-up took {phys.setup_s.iloc[-1]:.2f} s and the solve "
-            f"{phys.seconds.iloc[-1]:.2f} s on this machine.")
+            f"At the physical ρ, AMG-CG with {name} takes {int(phys.iterations.min())}–{int(phys.iterations.max())} "
+            f"iterations from {int(phys.n_vertices.min()):,} to {int(phys.n_vertices.max()):,} vertices "
+            f"(1 − ρ from {phys.one_minus_rho.max():.1e} down to {phys.one_minus_rho.min():.1e}; "
+            + (f"{int(fixed.iterations.min())}–{int(fixed.iterations.max())} at the fixed ρ from 1,000 vertices; " if len(fixed) else "")
+            + f"at {int(phys.n_vertices.iloc[-1]):,} vertices {int(phys.iterations.iloc[-1])} iterations, solve "
+            f"{phys.seconds.iloc[-1]:.2f} s after a {phys.setup_s.iloc[-1]:.2f} s set-up on this machine).")
+        parts.append("")
+    if len(cg):
+        parts.append(f"Plain CG's count at the physical ρ grows from {int(cg.iterations.min())} to "
+                     f"{int(cg.iterations.max())} over the sizes it ran (to {int(cg.n_vertices.max()):,} vertices).")
     parts += ["", _table(df)]
     return "\n".join(parts)
 
@@ -204,18 +222,21 @@ def report_gpu(folder: Path, figures: Path, card: str) -> str:
         return "No GPU rows."
     df = read_table(path)
     parts = [_plot(df, figures, "shot_solve_gpu.png", f"shot solve on {card}: AMG-CG (CuPy V-cycles), Warp CG, CuPy CG"), ""]
-    ok = df[df.status == "ok"]
+    ok = df[df.status == "ok"].assign(solver=solver_labels(df))
     big = ok[ok.n_vertices == ok.n_vertices.max()]
     for rho_kind in ("fixed", "physical"):
         g = big[big.rho_mode == rho_kind].set_index("solver")
-        if "amg" in g.index:
+        for amg_label in ("amg-V", "amg-K"):
+            if amg_label not in g.index:
+                continue
+            a = g.loc[amg_label]
             line = (f"At {int(big.n_vertices.max()):,} vertices, {rho_kind} ρ (1 − ρ = {g.one_minus_rho.iloc[0]:.1e}) on {card}: "
-                    f"AMG-CG {g.loc['amg', 'seconds'] * 1e3:.1f} ms ({int(g.loc['amg', 'iterations'])} iterations, "
-                    f"set-up {g.loc['amg', 'setup_s']:.2f} s on the host, once per mesh)")
+                    f"AMG-CG, {amg_label[-1]}-cycle, {a.seconds * 1e3:.1f} ms ({int(a.iterations)} iterations, "
+                    f"set-up {a.setup_s:.2f} s on the host, once per mesh)")
             for other in ("warp_cg", "cupy_cg"):
                 if other in g.index:
                     line += (f"; {other.replace('_', ' ')} {g.loc[other, 'seconds'] * 1e3:.1f} ms "
-                             f"({g.loc[other, 'seconds'] / g.loc['amg', 'seconds']:.1f}× AMG)")
+                             f"({g.loc[other, 'seconds'] / a.seconds:.1f}× AMG)")
             parts.append(line + ".")
     parts += ["", _table(df)]
     return "\n\n".join(parts)

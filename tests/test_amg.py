@@ -24,6 +24,34 @@ def test_amg_matches_the_direct_solve(rho):
     assert np.abs(got.shot - ref.shot).max() / np.abs(ref.shot).max() < 1e-8 / (1 - rho)
 
 
+@pytest.mark.parametrize("cycle", ["K", "V"])
+def test_each_cycle_matches_the_direct_solve(cycle):
+    mesh, S, E = _system(16000, 1 - 1e-5)
+    K, t = shooting.symmetrized_system(E, S, mesh.adjacency)
+    h = amg.AmgHierarchy(K)
+    assert h.n_levels >= 3  # the K-cycle's inner solves happen (a level between the finest and the coarsest)
+    got = amg.pcg_shot(h, K, t, E, tol=1e-8, cycle=cycle)
+    ref = shooting.solve_direct(E, strain=S, adjacency=mesh.adjacency)
+    assert got.residual <= 1e-8
+    assert np.abs(got.shot - ref.shot).max() / np.abs(ref.shot).max() < 1e-8 / 1e-5
+
+
+def test_the_k_cycle_needs_no_more_iterations_than_the_v_cycle_and_is_the_host_default():
+    mesh, S, E = _system(16000, 1 - 1e-5)
+    K, t = shooting.symmetrized_system(E, S, mesh.adjacency)
+    h = amg.AmgHierarchy(K)
+    k, v = (amg.pcg_shot(h, K, t, E, tol=1e-6, cycle=c).iterations for c in ("K", "V"))
+    assert k <= v
+    assert amg.default_cycle("cpu") == "K" and amg.default_cycle("cuda:0") == "V"
+    assert amg.pcg_shot(h, K, t, E, tol=1e-6).iterations == k  # the host default
+    # the work count: the V-cycle's is CG's product plus (2·sweeps + 1) products a level; the
+    # K-cycle's bound is larger (levels below the finest visited twice as often, per level)
+    v_work = h.level_nnz[0] + (2 * h.sweeps + 1) * sum(h.level_nnz)
+    assert h.work_per_iteration("V") == v_work < h.work_per_iteration("K")
+    with pytest.raises(amg.UserError, match="unknown AMG cycle 'W'; valid: K, V"):
+        amg.pcg_shot(h, K, t, E, cycle="W")
+
+
 def test_iterations_stay_flat_across_resolution_and_rho():
     counts = {}
     for n in (255, 4000, 16000):

@@ -21,6 +21,13 @@ about flat from 255 to millions of vertices and as ρ → 1.
   preconditions the K of another (a nearby SPD operator) — CG stays exact, only the
   iteration count may change.
 * The stopping test is the shooting residual every other solver uses, ``max unshot / f ≤ tol``.
+* Two cycles (``cycle``): ``V``, one coarse correction a level; ``K`` (Notay's K-cycle), whose
+  coarse correction at every level below the finest is two steps of flexible CG preconditioned by
+  the next level's cycle, the outer CG flexible too. At the physical ρ of the shot system the
+  V-cycle's count grows with the levels (13 → 30 iterations from 65 k to 3 M vertices) and the
+  K-cycle's does not (11 → 12, and 2.6× faster on the host at 3 M). The K-cycle takes a host
+  decision at each coarse level (is one inner step enough?), so on a GPU it synchronizes there; the
+  V-cycle is the default on a device until the K-cycle is measured there.
 """
 from __future__ import annotations
 
@@ -37,6 +44,16 @@ from lungbench.core.errors import NumericalFailure, UserError
 SMOOTHER_OMEGA = 4.0 / 3.0
 #: the coarsest level is solved densely once it has at most this many unknowns
 MAX_COARSE = 500
+#: the cycles (module docstring) and the default of each kind of device
+CYCLES = ("K", "V")
+#: a K-cycle's second inner step is skipped when the first leaves at most this fraction of the
+#: coarse residual (Notay's t = 0.25)
+K_CYCLE_ENOUGH = 0.25
+
+
+def default_cycle(device: str) -> str:
+    """``K`` on the host (measured), ``V`` on a GPU (the cycle measured there so far)."""
+    return "K" if device == "cpu" else "V"
 
 
 def _array_module(device: str):
@@ -89,6 +106,7 @@ class AmgHierarchy:
         self.n_levels = len(ml.levels)
         self.operator_complexity = float(ml.operator_complexity())
         self.levels: list[_Level] = []
+        self.level_nnz = [int(lev.A.nnz) for lev in ml.levels]
         for k, lev in enumerate(ml.levels):
             A = lev.A.tocsr()
             d = A.diagonal()
@@ -132,6 +150,61 @@ class AmgHierarchy:
             x = x + level.inv_diag_omega * (b - level.A @ x)
         return x
 
+    def kcycle(self, b, k: int = 0):
+        """One K-cycle for ``A_k x = b`` from x = 0: the V-cycle's smoothing, with the coarse
+        problem solved by (at most) two flexible-CG steps preconditioned by the next K-cycle."""
+        level = self.levels[k]
+        if k == len(self.levels) - 1:
+            return self._coarse_solve(b)
+        x = level.inv_diag_omega * b
+        for _ in range(self.sweeps - 1):
+            x = x + level.inv_diag_omega * (b - level.A @ x)
+        coarse_b = level.R @ (b - level.A @ x)
+        if k + 2 == len(self.levels):  # the next level is the coarsest: solved exactly
+            coarse_x = self._coarse_solve(coarse_b)
+        else:
+            coarse_x = self._two_fcg_steps(coarse_b, k + 1)
+        x = x + level.P @ coarse_x
+        for _ in range(self.sweeps):
+            x = x + level.inv_diag_omega * (b - level.A @ x)
+        return x
+
+    def _two_fcg_steps(self, b, k: int):
+        """``A_k x ≈ b`` by one or two flexible-CG steps from 0, each preconditioned by a
+        K-cycle on level k (Notay & Vassilevski 2008, Algorithm 2.1)."""
+        xp, A = self.xp, self.levels[k].A
+        c = self.kcycle(b, k)
+        v = A @ c
+        rho1, alpha1 = float(c @ v), float(c @ b)
+        r = b - (alpha1 / rho1) * v
+        if float(xp.linalg.norm(r)) <= K_CYCLE_ENOUGH * float(xp.linalg.norm(b)):
+            return (alpha1 / rho1) * c
+        d = self.kcycle(r, k)
+        w = A @ d
+        gamma, beta, alpha2 = float(d @ v), float(d @ w), float(d @ r)
+        rho2 = beta - gamma * gamma / rho1
+        return (alpha1 / rho1 - gamma * alpha2 / (rho1 * rho2)) * c + (alpha2 / rho2) * d
+
+    def precondition(self, r, cycle: str):
+        if cycle == "K":
+            return self.kcycle(r)
+        if cycle == "V":
+            return self.vcycle(r)
+        raise UserError(f"unknown AMG cycle {cycle!r}; valid: {', '.join(CYCLES)}")
+
+    def work_per_iteration(self, cycle: str) -> float:
+        """Matrix entries visited by one PCG iteration: CG's product and, per level visit, the
+        smoothing sweeps and the residual (``2·sweeps + 1`` products); a K-cycle visits level k
+        (0 < k, above the coarsest) 2ᵏ times at most, each visit with one more product (its
+        inner CG step): an upper bound, as if every inner solve took its second step."""
+        visits, work = 1, float(self.level_nnz[0])
+        for k, nnz in enumerate(self.level_nnz):
+            inner = cycle == "K" and 0 < k < len(self.level_nnz) - 1
+            if inner:
+                visits *= 2
+            work += visits * ((2 * self.sweeps + 1) + (1 if inner else 0)) * nnz
+        return work
+
 
 def _lambda_max_jacobi(A: sp.csr_matrix, d: np.ndarray, iterations: int = 10) -> float:
     """λmax(D⁻¹A) from a few deterministic power iterations, ×1.1 for safety, capped by the
@@ -160,13 +233,15 @@ def _sync(xp) -> None:
         xp.cuda.Device().synchronize()
 
 
-def _pcg_loop(hierarchy: AmgHierarchy, A, b, converged, max_iterations: int):
+def _pcg_loop(hierarchy: AmgHierarchy, A, b, converged, max_iterations: int, cycle: str = "V"):
     """Preconditioned CG on the device arrays ``A x = b`` from x = 0, until ``converged(r)``;
-    ``(x, iterations)`` on the device."""
+    ``(x, iterations)`` on the device. With the K-cycle (a preconditioner that is not a fixed
+    linear map) the CG is flexible: β = zₖ₊₁·(rₖ₊₁ − rₖ) / zₖ·rₖ."""
     xp = hierarchy.xp
+    flexible = cycle == "K"
     x = xp.zeros_like(b)
     r = b.copy()
-    z = hierarchy.vcycle(r)
+    z = hierarchy.precondition(r, cycle)
     p = z.copy()
     rz = float(r @ z)
     iterations = 0
@@ -174,13 +249,15 @@ def _pcg_loop(hierarchy: AmgHierarchy, A, b, converged, max_iterations: int):
         q = A @ p
         alpha = rz / float(p @ q)
         x += alpha * p
+        r_before = r.copy() if flexible else None
         r -= alpha * q
         iterations += 1
         if converged(r):
             break
-        z = hierarchy.vcycle(r)
+        z = hierarchy.precondition(r, cycle)
         rz_new = float(r @ z)
-        p = z + (rz_new / rz) * p
+        beta = (rz_new - float(r_before @ z)) / rz if flexible else rz_new / rz
+        p = z + beta * p
         rz = rz_new
     return x, iterations
 
@@ -194,7 +271,7 @@ class PcgSolve:
 
 
 def pcg(hierarchy: AmgHierarchy, A: sp.csr_matrix, b: np.ndarray, tol: float = 1e-10,
-        max_iterations: int = 2000) -> PcgSolve:
+        max_iterations: int = 2000, cycle: str = "V") -> PcgSolve:
     """``A x = b`` (SPD, the hierarchy's matrix or one near it) by AMG-preconditioned CG on the
     hierarchy's device, to the relative residual ``‖b − A x‖₂ / ‖b‖₂ ≤ tol``."""
     xp = hierarchy.xp
@@ -203,7 +280,7 @@ def pcg(hierarchy: AmgHierarchy, A: sp.csr_matrix, b: np.ndarray, tol: float = 1
     target = 0.5 * tol * float(xp.linalg.norm(bd))  # margin for the drift of the recursive residual
     _sync(xp)
     t0 = time.perf_counter()
-    x, iterations = _pcg_loop(hierarchy, Ad, bd, lambda r: float(xp.linalg.norm(r)) <= target, max_iterations)
+    x, iterations = _pcg_loop(hierarchy, Ad, bd, lambda r: float(xp.linalg.norm(r)) <= target, max_iterations, cycle)
     _sync(xp)
     seconds = time.perf_counter() - t0
     x = x if xp is np else xp.asnumpy(x)
@@ -215,18 +292,20 @@ def pcg(hierarchy: AmgHierarchy, A: sp.csr_matrix, b: np.ndarray, tol: float = 1
 
 
 def pcg_shot(hierarchy: AmgHierarchy, K, t: np.ndarray, E: sp.csr_matrix, force: float = 1.0,
-             tol: float = 1e-6, max_iterations: int = 500) -> AmgSolve:
+             tol: float = 1e-6, max_iterations: int = 500, cycle: str | None = None) -> AmgSolve:
     """Preconditioned CG on ``K x = f/t`` (``shot = t·x``), stopping on the shooting residual
     ``max|f + Eᵀ shot − shot| / f ≤ tol``, evaluated on the device each iteration as
-    ``max|t · (f/t − K x)| / f`` (the same quantity, since ``I − Eᵀ = T K T⁻¹``)."""
+    ``max|t · (f/t − K x)| / f`` (the same quantity, since ``I − Eᵀ = T K T⁻¹``). ``cycle``:
+    ``K`` or ``V`` (None: :func:`default_cycle` of the hierarchy's device)."""
     xp = hierarchy.xp
+    cycle = cycle or default_cycle(hierarchy.device)
     Kd = hierarchy.levels[0].A if K is None else hierarchy.put(K)
     td = xp.asarray(t)
     b = xp.asarray(np.full(len(t), float(force)) / t)
     limit = 0.5 * tol * force  # margin for the drift of the recursive residual
     _sync(xp)
     t0 = time.perf_counter()
-    x, iterations = _pcg_loop(hierarchy, Kd, b, lambda r: float(xp.abs(td * r).max()) <= limit, max_iterations)
+    x, iterations = _pcg_loop(hierarchy, Kd, b, lambda r: float(xp.abs(td * r).max()) <= limit, max_iterations, cycle)
     _sync(xp)
     seconds = time.perf_counter() - t0
     shot = t * (x if xp is np else xp.asnumpy(x))
@@ -268,6 +347,6 @@ def solve_amg(K: sp.csr_matrix, t: np.ndarray, E: sp.csr_matrix, adjacency: sp.c
     ``(solve, work)``, work in matrix entries visited. ``seconds`` is the PCG solve (the
     hierarchy set-up, done once per mesh and ρ, is ``setup_s`` of the hierarchy)."""
     hierarchy, _ = hierarchy_for(K, adjacency, rho, device)
-    result = pcg_shot(hierarchy, K, t, E, force=force, tol=tol)
-    per_iteration = K.nnz * (1.0 + (2 * hierarchy.sweeps + 1) * hierarchy.operator_complexity)
-    return result, int(result.iterations * per_iteration)
+    cycle = default_cycle(device)
+    result = pcg_shot(hierarchy, K, t, E, force=force, tol=tol, cycle=cycle)
+    return result, int(result.iterations * hierarchy.work_per_iteration(cycle))
