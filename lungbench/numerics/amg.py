@@ -135,9 +135,9 @@ class AmgHierarchy:
             return sla.cho_solve(self.coarse_factor, b)
         return self.coarse_inverse @ b
 
-    def vcycle(self, b, k: int = 0):
-        """One V-cycle for ``A_k x = b`` from x = 0 (a symmetric preconditioner: the same
-        number of Jacobi sweeps before and after the coarse correction)."""
+    def _cycle(self, b, k: int, coarse_solve):
+        """One cycle for ``A_k x = b`` from x = 0: ``sweeps`` Jacobi sweeps, the coarse correction
+        ``coarse_solve(restricted residual, k + 1)``, ``sweeps`` sweeps again (symmetric)."""
         level = self.levels[k]
         if k == len(self.levels) - 1:
             return self._coarse_solve(b)
@@ -145,29 +145,24 @@ class AmgHierarchy:
         for _ in range(self.sweeps - 1):
             x = x + level.inv_diag_omega * (b - level.A @ x)
         residual = b - level.A @ x
-        x = x + level.P @ self.vcycle(level.R @ residual, k + 1)
+        x = x + level.P @ coarse_solve(level.R @ residual, k + 1)
         for _ in range(self.sweeps):
             x = x + level.inv_diag_omega * (b - level.A @ x)
         return x
 
+    def vcycle(self, b, k: int = 0):
+        """One V-cycle for ``A_k x = b`` from x = 0: the coarse problem by one V-cycle."""
+        return self._cycle(b, k, self.vcycle)
+
     def kcycle(self, b, k: int = 0):
-        """One K-cycle for ``A_k x = b`` from x = 0: the V-cycle's smoothing, with the coarse
-        problem solved by (at most) two flexible-CG steps preconditioned by the next K-cycle."""
-        level = self.levels[k]
-        if k == len(self.levels) - 1:
+        """One K-cycle for ``A_k x = b`` from x = 0: the coarse problem by (at most) two
+        flexible-CG steps preconditioned by the next K-cycle (exactly, next to the coarsest)."""
+        return self._cycle(b, k, self._k_coarse)
+
+    def _k_coarse(self, b, k: int):
+        if k == len(self.levels) - 1:  # the coarsest: solved exactly
             return self._coarse_solve(b)
-        x = level.inv_diag_omega * b
-        for _ in range(self.sweeps - 1):
-            x = x + level.inv_diag_omega * (b - level.A @ x)
-        coarse_b = level.R @ (b - level.A @ x)
-        if k + 2 == len(self.levels):  # the next level is the coarsest: solved exactly
-            coarse_x = self._coarse_solve(coarse_b)
-        else:
-            coarse_x = self._two_fcg_steps(coarse_b, k + 1)
-        x = x + level.P @ coarse_x
-        for _ in range(self.sweeps):
-            x = x + level.inv_diag_omega * (b - level.A @ x)
-        return x
+        return self._two_fcg_steps(b, k)
 
     def _two_fcg_steps(self, b, k: int):
         """``A_k x ≈ b`` by one or two flexible-CG steps from 0, each preconditioned by a
