@@ -24,11 +24,13 @@ def test_amg_matches_the_direct_solve(rho):
     assert np.abs(got.shot - ref.shot).max() / np.abs(ref.shot).max() < 1e-8 / (1 - rho)
 
 
-@pytest.mark.parametrize("cycle", ["K", "V"])
-def test_each_cycle_matches_the_direct_solve(cycle):
+@pytest.mark.parametrize("cycle, host_decisions", [("K", True), ("K", False), ("V", True)])
+def test_each_cycle_matches_the_direct_solve(cycle, host_decisions):
+    """V, K, and K as a device runs it (both inner steps always, no host decision)."""
     mesh, S, E = _system(16000, 1 - 1e-5)
     K, t = shooting.symmetrized_system(E, S, mesh.adjacency)
     h = amg.AmgHierarchy(K)
+    h.host_decisions = host_decisions
     assert h.n_levels >= 3  # the K-cycle's inner solves happen (a level between the finest and the coarsest)
     got = amg.pcg_shot(h, K, t, E, tol=1e-8, cycle=cycle)
     ref = shooting.solve_direct(E, strain=S, adjacency=mesh.adjacency)

@@ -25,9 +25,10 @@ about flat from 255 to millions of vertices and as ρ → 1.
   coarse correction at every level below the finest is two steps of flexible CG preconditioned by
   the next level's cycle, the outer CG flexible too. At the physical ρ of the shot system the
   V-cycle's count grows with the levels (13 → 30 iterations from 65 k to 3 M vertices) and the
-  K-cycle's does not (11 → 12, and 2.6× faster on the host at 3 M). The K-cycle takes a host
-  decision at each coarse level (is one inner step enough?), so on a GPU it synchronizes there; the
-  V-cycle is the default on a device until the K-cycle is measured there.
+  K-cycle's does not (11 → 12, and 1.9× faster on the host at 3 M). On the host the K-cycle
+  skips an inner step that is not needed; on a device it always takes both, with every scalar
+  left on the device, so it never waits for the host. The V-cycle is the default on a device
+  until the K-cycle is measured there.
 """
 from __future__ import annotations
 
@@ -95,6 +96,8 @@ class AmgHierarchy:
         t0 = time.perf_counter()
         self.device, self.sweeps = device, sweeps
         self.xp, self.xsp = _array_module(device)
+        #: whether the K-cycle may take decisions on the host (see :meth:`_two_fcg_steps`)
+        self.host_decisions = self.xp is np
         # pyamg builds the aggregates and the smoothed prolongators only: the smoothers are ours
         # (so the same cycle runs on a device), and the prolongation smoother's weight comes from
         # a local (Gershgorin-type) bound instead of an eigenvalue estimate per level
@@ -166,17 +169,24 @@ class AmgHierarchy:
 
     def _two_fcg_steps(self, b, k: int):
         """``A_k x ≈ b`` by one or two flexible-CG steps from 0, each preconditioned by a
-        K-cycle on level k (Notay & Vassilevski 2008, Algorithm 2.1)."""
-        xp, A = self.xp, self.levels[k].A
+        K-cycle on level k (Notay & Vassilevski 2008, Algorithm 2.1). With ``host_decisions``
+        (the host's default) the second step is skipped when the first is enough; without (a
+        device's default) both steps always run and every scalar stays on the device, so the
+        cycle never waits for the host."""
+        xp, A, host = self.xp, self.levels[k].A, self.host_decisions
         c = self.kcycle(b, k)
         v = A @ c
-        rho1, alpha1 = float(c @ v), float(c @ b)
+        rho1, alpha1 = c @ v, c @ b  # 0-d arrays on a device
+        if host:
+            rho1, alpha1 = float(rho1), float(alpha1)
         r = b - (alpha1 / rho1) * v
-        if float(xp.linalg.norm(r)) <= K_CYCLE_ENOUGH * float(xp.linalg.norm(b)):
+        if host and float(xp.linalg.norm(r)) <= K_CYCLE_ENOUGH * float(xp.linalg.norm(b)):
             return (alpha1 / rho1) * c
         d = self.kcycle(r, k)
         w = A @ d
-        gamma, beta, alpha2 = float(d @ v), float(d @ w), float(d @ r)
+        gamma, beta, alpha2 = d @ v, d @ w, d @ r
+        if host:
+            gamma, beta, alpha2 = float(gamma), float(beta), float(alpha2)
         rho2 = beta - gamma * gamma / rho1
         return (alpha1 / rho1 - gamma * alpha2 / (rho1 * rho2)) * c + (alpha2 / rho2) * d
 
