@@ -275,13 +275,17 @@ def _valence_sentence(bias_csv: Path) -> list[str]:
 def _gpu_frame_rates(folder: Path, rates) -> list[str]:
     """The same sizes on the GPU, from ``make bench-gpu`` (``gpu/scaling/kernel.csv``), when it ran."""
     kernel_csv = folder.parent / "gpu" / "scaling" / "kernel.csv"
-    meta_json = folder.parent / "gpu" / "metadata.json"
+    # the card of the run that made the kernel table: its study's own metadata, else the GPU run's
+    meta_json = next((p for p in (kernel_csv.parent / "metadata.json", folder.parent / "gpu" / "metadata.json")
+                      if p.exists()), None)
     if not kernel_csv.exists():
         return ["GPU: not run here (`make bench-gpu` on a CUDA machine adds it).", ""]
     import json
 
-    card = json.loads(meta_json.read_text()).get("gpu", "unknown card") if meta_json.exists() else "unknown card"
+    card = json.loads(meta_json.read_text()).get("gpu", "unknown card") if meta_json else "unknown card"
     k = read_table(kernel_csv)
+    if "status" in k.columns:  # sizes the kernel table left out (its time budget) have no timings
+        k = k[k.status == "ok"]
     k = k[k.n_vertices.isin(rates.n_vertices)].copy()
     k["update_us"] = k.precombined_s * 1e6
     k["fps"] = 1.0 / k.precombined_s

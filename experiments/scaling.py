@@ -32,6 +32,9 @@ DEFAULTS = {
     "kernel_repeats": 20,
     "substep_graph": 100,  # mass_spring substeps in one timed CUDA graph
     "substep_max_vertices": 1000000,
+    # the kernel table stops adding sizes once it has taken this long (the rest of the GPU part,
+    # the solve study and every method's ladder, still runs; the skipped sizes say why)
+    "kernel_max_seconds": 180.0,
     "solve_vertices": 3000000,  # the size of the GPU solve study
     "solve_rhos": [0.9, 0.99, 0.999, 0.9999],
     "solve_tol": 1e-6,
@@ -111,8 +114,17 @@ def _kernel_rows(cfg, progress, out: Path) -> list[dict]:
     from lungbench.numerics.kernels.device_timing import time_update
     from lungbench.geometry.loading import load_mesh
 
-    rows = []
+    rows, started = [], time.perf_counter()
     for n in cfg["sizes"]:
+        spent = time.perf_counter() - started
+        if rows and spent > cfg["kernel_max_seconds"]:  # the first size always runs
+            rows.append({"n_vertices": n, "status": "skipped",
+                         "reason": f"the kernel table had taken {spent:.0f} s, over kernel_max_seconds="
+                                   f"{cfg['kernel_max_seconds']:g} (the wall_*_s columns above say where it went)"})
+            write_table(out, rows)
+            if progress is not None:
+                progress.update(1)
+            continue
         wall = _Stopwatch()
         mesh = wall.part("mesh", load_mesh, f"phantom:{n}")
         method = registry.create("southwell", solver="jacobi", backend="warp", device=cfg["device"])
@@ -121,7 +133,7 @@ def _kernel_rows(cfg, progress, out: Path) -> list[dict]:
                         frames=cfg["kernel_frames"], repeats=cfg["kernel_repeats"])
         row.update(_rival_kernels(cfg, mesh, row["precombined_s"], wall))
         row.update(wall.columns())
-        rows.append(row)
+        rows.append({"status": "ok", **row})
         write_table(out, rows)
         if progress is not None:
             progress.update(1)
@@ -316,7 +328,18 @@ def report(folder: Path, figures: Path) -> str:
     ])
 
 
-def _kernel_section(kernel_rows) -> list[str]:
+def read_kernel_table(path: Path) -> tuple[pd.DataFrame, list[str]]:
+    """``(timed rows, one line per size left out and why)`` of a kernel table (a table of an
+    older run has no status: every row was timed)."""
+    k = read_table(path)
+    if "status" not in k.columns:
+        return k, []
+    skipped = k[k.status != "ok"]
+    return (k[k.status == "ok"].reset_index(drop=True),
+            [f"{int(r.n_vertices):,} vertices: {r.status} ({r.reason})" for r in skipped.itertuples()])
+
+
+def _kernel_section(kernel_rows, left_out=()) -> list[str]:
     k = kernel_rows.copy()
     for col in ("precombined_s", "memcpy_same_bytes_s", "copy_kernel_same_bytes_s", "paper_form_s",
                 "paper_copy_same_bytes_s", "interactive_frame_s", "nurbs_lattice_s", "spring_substep_s"):
@@ -346,6 +369,7 @@ def _kernel_section(kernel_rows) -> list[str]:
         "",
         *_rival_kernel_section(k),
         *_wall_section(k),
+        *([f"Not timed: {'; '.join(left_out)}.", ""] if left_out else []),
     ]
 
 
@@ -443,7 +467,7 @@ def report_gpu(folder: Path, figures: Path, card: str) -> str:
     lines = [f"Card: **{card}**. Every number in this section was measured on it, in one `make bench-gpu` run "
              "unless a table names another.", ""]
     if (folder / "kernel.csv").exists():
-        lines += _kernel_section(read_table(folder / "kernel.csv"))
+        lines += _kernel_section(*read_kernel_table(folder / "kernel.csv"))
     if (folder / "solve.csv").exists():
         lines += _solve_section(read_table(folder / "solve.csv"), figures, card)
     lines += _beside_the_cpu(folder)
@@ -534,7 +558,7 @@ def _beside_the_cpu(folder: Path) -> list[str]:
     import json
 
     meta = json.loads(cpu_meta.read_text())
-    kernel, rates, ladder = read_table(folder / "kernel.csv"), read_table(rates_csv), read_table(ladder_csv)
+    kernel, rates, ladder = read_kernel_table(folder / "kernel.csv")[0], read_table(rates_csv), read_table(ladder_csv)
     n = int(kernel.n_vertices.max())
     rate = rates[rates.n_vertices == n]
     cpu_run = ladder[(ladder.n_vertices == n) & (ladder.status == "ok") & (ladder.label == "southwell[solver=cg]")]

@@ -51,6 +51,15 @@ def test_scaling_gpu_part_runs_on_the_warp_cpu_device(tmp_path):
     wall = kernel[[c for c in kernel.columns if c.startswith("wall_")]]  # where each row's time went
     assert {"wall_mesh_s", "wall_prepare_s", "wall_update_s", "wall_nurbs_timing_s", "wall_springs_timing_s"} <= set(wall)
     assert (wall > 0).all().all()
+    # a kernel table over its time budget leaves the remaining sizes out, each saying why, and
+    # the rest of the GPU part still runs
+    cfg.update(kernel_max_seconds=0.0, solve_rhos=[0.9])
+    scaling.run(cfg, tmp_path / "budget", gpu=True)
+    kernel = read_table(tmp_path / "budget" / "kernel.csv")
+    assert list(kernel.status) == ["ok", "skipped"] and "over kernel_max_seconds=0" in kernel.reason.iloc[1]
+    assert (tmp_path / "budget" / "ladder.csv").exists()
+    timed, left_out = scaling.read_kernel_table(tmp_path / "budget" / "kernel.csv")
+    assert list(timed.n_vertices) == [255] and left_out[0].startswith("1,000 vertices: skipped")
     text = scaling.report_gpu(tmp_path, tmp_path / "figures", "a test card")
     assert "a test card" in text and "### The shot solve on the GPU" in text
     assert "### The rivals' kernels on the device" in text
