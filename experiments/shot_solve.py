@@ -221,7 +221,7 @@ def report_gpu(folder: Path, figures: Path, card: str) -> str:
     if not path.exists():
         return "No GPU rows."
     df = read_table(path)
-    parts = [_plot(df, figures, "shot_solve_gpu.png", f"shot solve on {card}: AMG-CG (CuPy V-cycles), Warp CG, CuPy CG"), ""]
+    parts = [_plot(df, figures, "shot_solve_gpu.png", f"shot solve on {card}: AMG-CG (CuPy cycles), Warp CG, CuPy CG"), ""]
     ok = df[df.status == "ok"].assign(solver=solver_labels(df))
     big = ok[ok.n_vertices == ok.n_vertices.max()]
     for rho_kind in ("fixed", "physical"):

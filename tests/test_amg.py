@@ -83,3 +83,21 @@ def test_amg_through_the_solver_dispatch():
     mesh, S, E = _system(1000, 0.95)
     got = shooting.solve("amg", E, S, mesh.adjacency, tol=1e-9)
     assert got.solver == "amg" and got.residual <= 1e-9
+
+
+def test_the_device_form_k_cycle_survives_an_exact_first_step():
+    """When the first inner step already solves the coarse problem, the second adds nothing
+    (ρ₂ = 0): the device form (no host decision) must return the first step, not 0/0."""
+    import scipy.sparse.linalg as spla
+
+    mesh, S, E = _system(16000, 1 - 1e-5)
+    K, _ = shooting.symmetrized_system(E, S, mesh.adjacency)
+    h = amg.AmgHierarchy(K)
+    h.host_decisions = False
+    A = h.levels[1].A
+    solution = np.cos(np.arange(A.shape[0]))
+    b = A @ solution  # the first step's direction is the solution: its residual is exactly 0
+    h.kcycle = lambda rhs, k=0: solution.copy() if rhs is b else spla.spsolve(A.tocsc(), rhs)
+    with np.errstate(all="raise"):
+        x = h._two_fcg_steps(b, 1)
+    np.testing.assert_allclose(x, solution, rtol=1e-12)

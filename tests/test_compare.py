@@ -139,3 +139,18 @@ def test_a_method_reproducible_to_a_floor_is_judged_to_it(tmp_path):
     _folder(tmp_path / "other", rows=[rows[0], {**rows[1], "upper_third_cc_mm": 0.2 * (1 + 1.3e-5)}])
     p = _cli(tmp_path / "old", tmp_path / "other")
     assert p.returncode == 1 and "southwell" in p.stdout and "arap" not in p.stdout
+
+
+def test_a_gpu_studys_own_record_is_not_a_separate_run_and_tolerance_0_is_exact(tmp_path):
+    """bench --gpu writes a metadata.json into each study (naming the "study"): comparing two
+    GPU folders still compares those studies' tables; and --tolerance 0 is exact for every row,
+    a method's floor included."""
+    rows = [{"method": "arap", "label": "arap[domain=volume]", "upper_third_cc_mm": 0.2}]
+    _folder(tmp_path / "old", rows=rows)
+    (tmp_path / "old" / "study" / "metadata.json").write_text(json.dumps({"study": "study", "gpu": "Card A"}))
+    _folder(tmp_path / "new", rows=[{**rows[0], "upper_third_cc_mm": 0.3}])
+    p = _cli(tmp_path / "old", tmp_path / "new")
+    assert p.returncode == 1 and "upper_third_cc_mm 0.2 -> 0.3" in p.stdout and "not compared" not in p.stdout
+    _folder(tmp_path / "near", rows=[{**rows[0], "upper_third_cc_mm": 0.2 * (1 + 1.3e-5)}])
+    assert _cli(tmp_path / "old", tmp_path / "near").returncode == 0
+    assert _cli(tmp_path / "old", tmp_path / "near", "--tolerance", "0").returncode == 1

@@ -144,12 +144,17 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
                 folder.mkdir(parents=True, exist_ok=True)
                 before = s.parallel_runs
                 cfg = {**configs[name], "__gpu__": gpu}
+                if gpu:  # an earlier run's record must not name this run's rows, should it be cut
+                    (folder / "metadata.json").unlink(missing_ok=True)
                 result = cached_study(name, cfg, folder, lambda: _call(module.run, configs[name], folder, bar,
                                                                        cache_dir=out / "runs", gpu=gpu),
                                       bar, _call(module.steps, configs[name], gpu=gpu))
                 timings[name] = result["seconds"]
                 if gpu:  # GPU runs are rare and often one study at a time: each study names its own run
-                    write_json(folder / "metadata.json", {**meta, "study": name})
+                    # (written after the study, so never cached as one of its files; a study cut
+                    # short has none, and the GPU folder's metadata.json, this run's, names it)
+                    write_json(folder / "metadata.json", {**meta, "study": name,
+                                                          **({"reused_from_cache": True} if result["reused"] else {})})
                 if result["reused"]:
                     reused.append(name)
                 if s.parallel_runs > before:

@@ -23,6 +23,7 @@ repeats as a last resort. Then:
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
@@ -187,8 +188,9 @@ def compare_folders(old, new, factor: float = 1.5, tolerance: float = 1e-6, min_
         raise UserError(f"compare: {old} holds no result tables (*.csv)")
     result.added = [f"table {t}" for t in new_tables if t not in old_tables]
     # a subfolder with its own metadata.json is a separate run (results/gpu: `make bench-gpu`):
-    # compared when both have it, else named and left out
-    separate = {p.parent.relative_to(old).as_posix() for p in old.glob("*/metadata.json")}
+    # compared when both have it, else named and left out; a study's own record inside a GPU
+    # run (its metadata.json names the "study") is not a separate run
+    separate = {p.parent.relative_to(old).as_posix() for p in old.glob("*/metadata.json") if not _is_study_record(p)}
     result.not_compared = sorted(f"{d}/" for d in separate if not (new / d / "metadata.json").exists())
     for name, path in old_tables.items():
         if any(name.startswith(d) for d in result.not_compared):
@@ -227,7 +229,7 @@ def _compare_table(name, a, b, result, factor, tolerance, min_seconds):
             reason = rb.get("reason", "")
             result.failures.append(f"{where}: {rb['status']}" + (f" ({reason})" if isinstance(reason, str) and reason else ""))
             continue
-        row_tolerance = max(tolerance, method_floor(ra))
+        row_tolerance = max(tolerance, method_floor(ra)) if tolerance > 0 else 0.0  # --tolerance 0: exact
         for c in a.columns:
             if c in keys or c in METADATA_COLUMNS or c in TEXT_NOT_COMPARED or is_rate(c):
                 continue
@@ -250,19 +252,37 @@ def _compare_table(name, a, b, result, factor, tolerance, min_seconds):
                 result.changed.append(f"{where}: {c} {va!r} -> {vb!r}")
 
 
+def _is_study_record(path: Path) -> bool:
+    try:
+        return "study" in json.loads(path.read_text())
+    except (OSError, ValueError, TypeError):
+        return False
+
+
 def method_floor(row) -> float:
     """The reproducibility floor (``Method.reproducible_to``) of the method a row comes from,
     found from its ``method``, ``label`` or ``short_label`` column; 0 when there is none, or the
     method is not installed here."""
-    from lungbench.contract import registry
-
     for column in ("method", "label", "short_label"):
         value = row.get(column)
         if isinstance(value, str) and value:
-            name = value.split("[", 1)[0]
-            if name in registry.available():
-                return float(registry.get(name).reproducible_to or 0.0)
+            floor = _floor_of(value.split("[", 1)[0])
+            if floor is not None:
+                return floor
     return 0.0
+
+
+@functools.lru_cache(maxsize=None)
+def _floor_of(name: str) -> float | None:
+    """``reproducible_to`` of the method called ``name`` (0.0 without one); None when no such
+    method can be loaded here (a plugin that is not installed, or fails to import)."""
+    from lungbench.contract import registry
+
+    try:
+        cls = registry.available().get(name)
+    except Exception:  # noqa: BLE001 - a broken plugin must not stop a comparison
+        return None
+    return None if cls is None else float(cls.reproducible_to or 0.0)
 
 
 def _timing(where, column, va, vb, result, factor, min_seconds):

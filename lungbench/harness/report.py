@@ -80,7 +80,7 @@ def write_report(folder: Path) -> Path:
         gpu = folder / "gpu"
         if (gpu / "metadata.json").exists():
             gpu_meta = _read_json(gpu / "metadata.json", problems, folder)
-            cards = sorted({(_study_meta(gpu, name, gpu_meta, problems, folder).get("gpu") or "unknown card")
+            cards = sorted({(_study_meta(gpu, name, gpu_meta, [], folder).get("gpu") or "unknown card")  # read again below
                             for name in studies.names() if (gpu / name).is_dir() and any((gpu / name).glob("*.csv"))}
                            or {gpu_meta.get("gpu") or "unknown card"})
             sections += [f"# GPU runs ({', '.join(cards)})", "",
@@ -203,8 +203,11 @@ def _gpu_sections(folder: Path, figures: Path, meta: dict, problems: list[str], 
                             f"{module.TITLE}, GPU part")
             if body is not None:
                 head = [f"## {module.TITLE}, GPU part (`{name} --gpu`)", ""]
-                if run is not meta:
-                    head += [f"Run: **{card}**, {run.get('cpu_count')}-core `{run.get('cpu')}` host, git "
-                             f"{run.get('git_sha')}, started {run.get('started')}. {run.get('note', '')}".rstrip(), ""]
+                same = all(run.get(k) == meta.get(k) for k in ("gpu", "git_sha", "started"))
+                if run and not same:  # a study of another run than the folder's
+                    head += [f"Run: **{card}**, {run.get('cpu_count', '?')}-core `{run.get('cpu', '?')}` host, git "
+                             f"{run.get('git_sha', '?')}, started {run.get('started', '?')}"
+                             f"{' (rows reused from the cache)' if run.get('reused_from_cache') else ''}. "
+                             f"{run.get('note', '')}".rstrip(), ""]
                 parts += [*head, body, ""]
     return parts

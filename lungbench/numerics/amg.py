@@ -50,6 +50,9 @@ CYCLES = ("K", "V")
 #: a K-cycle's second inner step is skipped when the first leaves at most this fraction of the
 #: coarse residual (Notay's t = 0.25)
 K_CYCLE_ENOUGH = 0.25
+#: ... and left out when what it adds to the first is rounding (its A-norm² after the first
+#: direction's part, relative to its own)
+K_CYCLE_CANCELLED = 1e-12
 
 
 def default_cycle(device: str) -> str:
@@ -187,8 +190,14 @@ class AmgHierarchy:
         gamma, beta, alpha2 = d @ v, d @ w, d @ r
         if host:
             gamma, beta, alpha2 = float(gamma), float(beta), float(alpha2)
-        rho2 = beta - gamma * gamma / rho1
-        return (alpha1 / rho1 - gamma * alpha2 / (rho1 * rho2)) * c + (alpha2 / rho2) * d
+        rho2 = beta - gamma * gamma / rho1  # d's A-norm² after its c part: ≥ 0, lost to cancellation
+        if host:  # when d adds nothing to c
+            if not rho2 > K_CYCLE_CANCELLED * beta:
+                return (alpha1 / rho1) * c
+            return (alpha1 / rho1 - gamma * alpha2 / (rho1 * rho2)) * c + (alpha2 / rho2) * d
+        useful = rho2 > K_CYCLE_CANCELLED * beta  # on the device, without waiting for it
+        d_share = xp.where(useful, alpha2 / xp.where(useful, rho2, 1.0), 0.0)
+        return (alpha1 / rho1 - gamma * d_share / rho1) * c + d_share * d
 
     def precondition(self, r, cycle: str):
         if cycle == "K":
