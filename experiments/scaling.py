@@ -60,6 +60,10 @@ def _entries(cfg: dict, key: str) -> list[dict]:
 
 
 def steps(cfg: dict, gpu: bool = False) -> int:
+    """The progress steps of a run; checks the config first (before any work)."""
+    if gpu and not cfg["kernel_max_seconds"] >= 0:
+        raise ConfigError(f"configs/scaling.toml: kernel_max_seconds must be zero (only the first size) or more, "
+                          f"got {cfg['kernel_max_seconds']}")
     runs = _entries(cfg, "gpu_runs" if gpu else "runs")
     extra = len(cfg["sizes"]) + len(cfg["solve_rhos"]) + 1 if gpu else 0
     return len(runs) * len(cfg["sizes"]) + extra

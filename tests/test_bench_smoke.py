@@ -4,6 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 
 def test_smoke_bench_end_to_end(tmp_path):
     out = tmp_path / "smoke"
@@ -58,6 +60,10 @@ def test_scaling_gpu_part_runs_on_the_warp_cpu_device(tmp_path):
     kernel = read_table(tmp_path / "budget" / "kernel.csv")
     assert list(kernel.status) == ["ok", "skipped"] and "over kernel_max_seconds=0" in kernel.reason.iloc[1]
     assert (tmp_path / "budget" / "ladder.csv").exists()
+    from lungbench.core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="kernel_max_seconds must be zero .* or more, got -5"):
+        scaling.steps({**cfg, "kernel_max_seconds": -5.0}, gpu=True)
     timed, left_out = scaling.read_kernel_table(tmp_path / "budget" / "kernel.csv")
     assert list(timed.n_vertices) == [255] and left_out[0].startswith("1,000 vertices: skipped")
     text = scaling.report_gpu(tmp_path, tmp_path / "figures", "a test card")
