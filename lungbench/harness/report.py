@@ -52,7 +52,7 @@ def write_report(folder: Path) -> Path:
     figures = folder / "figures"
     sections: list[str] = []
     if meta.get("gpu_run"):
-        sections += _gpu_sections(folder, figures, meta, problems, missing)
+        sections += _gpu_sections(folder, figures, meta, problems, missing)[0]
     else:
         ran = _experiments_run(meta)
         for name in studies.names():
@@ -80,14 +80,12 @@ def write_report(folder: Path) -> Path:
         gpu = folder / "gpu"
         if (gpu / "metadata.json").exists():
             gpu_meta = _read_json(gpu / "metadata.json", problems, folder)
-            cards = sorted({(_study_meta(gpu, name, gpu_meta, [], folder).get("gpu") or "unknown card")  # read again below
-                            for name in studies.names() if (gpu / name).is_dir() and any((gpu / name).glob("*.csv"))}
-                           or {gpu_meta.get("gpu") or "unknown card"})
-            sections += [f"# GPU runs ({', '.join(cards)})", "",
+            gpu_parts, cards = _gpu_sections(gpu, figures, gpu_meta, problems, missing)
+            sections += [f"# GPU runs ({', '.join(cards or [gpu_meta.get('gpu') or 'unknown card'])})", "",
                          f"From `{gpu.name}/` (`make bench-gpu`, git {gpu_meta.get('git_sha')}, "
                          f"{gpu_meta.get('cpu_count')}-core `{gpu_meta.get('cpu')}` host, unless a study names its "
                          f"own run); its own report is [gpu/REPORT.md](gpu/REPORT.md). {gpu_meta.get('note', '')}", ""]
-            sections += _gpu_sections(gpu, figures, gpu_meta, problems, missing)
+            sections += gpu_parts
     parts = [
         "# lungbench report",
         "",
@@ -188,8 +186,10 @@ def _study_meta(folder: Path, name: str, meta: dict, problems: list[str], root: 
     return _read_json(own, problems, root) if own.exists() else meta
 
 
-def _gpu_sections(folder: Path, figures: Path, meta: dict, problems: list[str], missing: list[str]) -> list[str]:
-    parts = []
+def _gpu_sections(folder: Path, figures: Path, meta: dict, problems: list[str],
+                  missing: list[str]) -> tuple[list[str], list[str]]:
+    """The GPU studies' sections, and the cards that made them (sorted, each once)."""
+    parts, cards = [], set()
     root = folder.parent if meta is not None and (folder.parent / "metadata.json").exists() else folder
     for name in studies.names():
         module = experiment(name)
@@ -199,6 +199,7 @@ def _gpu_sections(folder: Path, figures: Path, meta: dict, problems: list[str], 
             problems += bad
             run = _study_meta(folder, name, meta, problems, root)
             card = run.get("gpu") or "unknown card"
+            cards.add(card)
             body = _section(module.report_gpu, (sub, figures, card), f"{name} --gpu", bad, missing,
                             f"{module.TITLE}, GPU part")
             if body is not None:
@@ -210,4 +211,4 @@ def _gpu_sections(folder: Path, figures: Path, meta: dict, problems: list[str], 
                              f"{' (rows reused from the cache)' if run.get('reused_from_cache') else ''}. "
                              f"{run.get('note', '')}".rstrip(), ""]
                 parts += [*head, body, ""]
-    return parts
+    return parts, sorted(cards)
