@@ -86,10 +86,19 @@ class Mesh:
     def edges(self) -> np.ndarray:
         """``(e, 2)`` unique undirected edges, ``i < j``."""
         F = self.faces.astype(np.int64)
-        n = max(self.n_vertices, 1)
-        e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-        key = _unique_keys(e.min(axis=1) * n + e.max(axis=1))
-        return np.stack([key // n, key % n], axis=1).astype(self.faces.dtype)
+        n, m = max(self.n_vertices, 1), len(F)
+        keys = np.empty(3 * m, dtype=np.int64)  # min·n + max of each face side, side by side
+        for k, (x, y) in enumerate(((0, 1), (1, 2), (2, 0))):
+            part = keys[k * m:(k + 1) * m]
+            np.minimum(F[:, x], F[:, y], out=part)
+            part *= n
+            part += np.maximum(F[:, x], F[:, y])
+        key = _unique_keys(keys)
+        i = key // n
+        out = np.empty((len(key), 2), dtype=self.faces.dtype)
+        out[:, 0] = i
+        out[:, 1] = key - i * n
+        return out
 
     @cached_property
     def edge_report(self) -> EdgeReport:
