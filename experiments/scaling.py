@@ -32,8 +32,9 @@ DEFAULTS = {
     "kernel_repeats": 20,
     "substep_graph": 100,  # mass_spring substeps in one timed CUDA graph
     "substep_max_vertices": 1000000,
-    # the kernel table stops adding sizes once it has taken this long (the rest of the GPU part,
-    # the solve study and every method's ladder, still runs; the skipped sizes say why)
+    # the kernel table adds no size that would take it past this (its time so far plus the last
+    # size's, scaled by the size): the rest of the GPU part, the solve study and every method's
+    # ladder, still runs; the skipped sizes say why
     "kernel_max_seconds": 180.0,
     "solve_vertices": 3000000,  # the size of the GPU solve study
     "solve_rhos": [0.9, 0.99, 0.999, 0.9999],
@@ -118,13 +119,16 @@ def _kernel_rows(cfg, progress, out: Path) -> list[dict]:
     from lungbench.numerics.kernels.device_timing import time_update
     from lungbench.geometry.loading import load_mesh
 
-    rows, started = [], time.perf_counter()
+    rows, started, last = [], _clock(), None
     for n in cfg["sizes"]:
-        spent = time.perf_counter() - started
-        if rows and spent > cfg["kernel_max_seconds"]:  # the first size always runs
+        spent = _clock() - started
+        # a size's wall time grows about in proportion to it (the measured rows' wall_*_s)
+        predicted = 0.0 if last is None else last[1] * n / last[0]
+        if rows and spent + predicted > cfg["kernel_max_seconds"]:  # the first size always runs
             rows.append({"n_vertices": n, "status": "skipped",
-                         "reason": f"the kernel table had taken {spent:.0f} s, over kernel_max_seconds="
-                                   f"{cfg['kernel_max_seconds']:g} (the wall_*_s columns above say where it went)"})
+                         "reason": f"the kernel table had taken {spent:.0f} s and this size would take about "
+                                   f"{predicted:.0f} s more, over kernel_max_seconds={cfg['kernel_max_seconds']:g} "
+                                   "(the wall_*_s columns above say where it went)"})
             write_table(out, rows)
             if progress is not None:
                 progress.update(1)
@@ -138,10 +142,14 @@ def _kernel_rows(cfg, progress, out: Path) -> list[dict]:
         row.update(_rival_kernels(cfg, mesh, row["precombined_s"], wall))
         row.update(wall.columns())
         rows.append({"status": "ok", **row})
+        last = (n, sum(wall.seconds.values()))
         write_table(out, rows)
         if progress is not None:
             progress.update(1)
     return rows
+
+
+_clock = time.perf_counter  # the kernel table's wall clock (a test replaces it)
 
 
 class _Stopwatch:
@@ -151,11 +159,11 @@ class _Stopwatch:
         self.seconds: dict[str, float] = {}
 
     def part(self, name: str, fn, *args, **kwargs):
-        t0 = time.perf_counter()
+        t0 = _clock()
         try:
             return fn(*args, **kwargs)
         finally:
-            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+            self.seconds[name] = self.seconds.get(name, 0.0) + _clock() - t0
 
     def columns(self) -> dict:
         return {f"wall_{name}_s": s for name, s in self.seconds.items()}

@@ -34,7 +34,7 @@ def test_smoke_bench_end_to_end(tmp_path):
                                         if not line.startswith(("SLOWER", "FASTER"))) + c.stderr[-1000:]
 
 
-def test_scaling_gpu_part_runs_on_the_warp_cpu_device(tmp_path):
+def test_scaling_gpu_part_runs_on_the_warp_cpu_device(tmp_path, monkeypatch):
     """The code of ``bench --gpu`` (kernel timing, solve study, report) on Warp's cpu device."""
     from lungbench.harness.studies import load_config
     from lungbench.experiments import scaling
@@ -64,6 +64,20 @@ def test_scaling_gpu_part_runs_on_the_warp_cpu_device(tmp_path):
 
     with pytest.raises(ConfigError, match="kernel_max_seconds must be zero .* or more, got -5"):
         scaling.steps({**cfg, "kernel_max_seconds": -5.0}, gpu=True)
+    # a size that would take the table past its budget (its time so far plus the last size's,
+    # scaled by the size) is left out before it starts; on a clock where every part takes 1 s
+    ticks = iter(range(10**6))
+    monkeypatch.setattr(scaling, "_clock", lambda: float(next(ticks)))
+    cfg.update(kernel_max_seconds=40.0)
+    scaling.run(cfg, tmp_path / "predicted", gpu=True)
+    kernel = read_table(tmp_path / "predicted" / "kernel.csv")
+    parts = kernel.filter(like="wall_").iloc[0].sum()
+    assert parts == 8  # mesh, prepare, update, nurbs (2), springs (2 set-up, 1 timing): 1 s each
+    assert list(kernel.status) == ["ok", "skipped"]
+    assert f"would take about {parts * 1000 / 255:.0f} s more" in kernel.reason.iloc[1]  # under 40 s alone
+    cfg.update(kernel_max_seconds=60.0)
+    scaling.run(cfg, tmp_path / "in_budget", gpu=True)
+    assert list(read_table(tmp_path / "in_budget" / "kernel.csv").status) == ["ok", "ok"]
     timed, left_out = scaling.read_kernel_table(tmp_path / "budget" / "kernel.csv")
     assert list(timed.n_vertices) == [255] and left_out[0].startswith("1,000 vertices: skipped")
     text = scaling.report_gpu(tmp_path, tmp_path / "figures", "a test card")
