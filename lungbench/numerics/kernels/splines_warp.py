@@ -7,7 +7,9 @@ each thread reads its vertex's three float32 knot parameters and its lung's inde
 knot vector of :class:`lungbench.numerics.splines.Direction`) and sums the tensor product over
 the lung's control displacements, which stay in cache. Bytes a vertex: 12 (rest) + 12
 (parameters) + 1 (lung) read, 12 written — about the ``southwell`` update's 36; the arithmetic is
-``3(p+1)² + (p+1)³·4`` flops more. Runs on Warp's ``cpu`` device (CI) and on ``cuda``.
+``3(p+1)² + (p+1)³·4`` flops more. At degree 3 (the default) a kernel of its own has every loop
+constant (unrolled, the basis in registers) and reads each control point as one 16-byte vector
+(the displacements are padded to four lanes). Runs on Warp's ``cpu`` device (CI) and on ``cuda``.
 """
 from __future__ import annotations
 
@@ -46,7 +48,7 @@ def basis_values(u: float, degree: int, intervals: int):
 
 @wp.kernel
 def ffd_update(rest: wp.array(dtype=wp.vec3f), params: wp.array(dtype=wp.vec3f), lung: wp.array(dtype=wp.uint8),
-               displacement: wp.array2d(dtype=wp.vec3f), n: int, degree: int, out: wp.array(dtype=wp.vec3f)):
+               displacement: wp.array2d(dtype=wp.vec4f), n: int, degree: int, out: wp.array(dtype=wp.vec3f)):
     """``out[i] = rest[i] + Σ B(params[i])·displacement[lung[i]]`` (``n`` control points a direction)."""
     i = wp.tid()
     u = params[i]
@@ -61,8 +63,67 @@ def ffd_update(rest: wp.array(dtype=wp.vec3f), params: wp.array(dtype=wp.vec3f),
             weight_ab = Nu[a] * Nv[b]
             row = ((su + a) * n + (sv + b)) * n + sw
             for c in range(degree + 1):
-                total += (weight_ab * Nw[c]) * displacement[patch, row + c]
+                d = displacement[patch, row + c]
+                total += (weight_ab * Nw[c]) * wp.vec3f(d[0], d[1], d[2])
     out[i] = rest[i] + total
+
+
+@wp.func
+def cubic_basis_values(u: float, intervals: int):
+    """:func:`basis_values` at degree 3, the recurrence written out (every index a constant, so
+    the values stay in registers)."""
+    span = wp.clamp(int(u * float(intervals)), 0, intervals - 1)
+    knot = span + 3
+    l1 = u - clamped_knot(knot, 3, intervals)
+    r1 = clamped_knot(knot + 1, 3, intervals) - u
+    l2 = u - clamped_knot(knot - 1, 3, intervals)
+    r2 = clamped_knot(knot + 2, 3, intervals) - u
+    l3 = u - clamped_knot(knot - 2, 3, intervals)
+    r3 = clamped_knot(knot + 3, 3, intervals) - u
+    # r = 1
+    temp = 1.0 / (r1 + l1)
+    n0 = r1 * temp
+    n1 = l1 * temp
+    # r = 2
+    temp = n0 / (r1 + l2)
+    n0 = r1 * temp
+    saved = l2 * temp
+    temp = n1 / (r2 + l1)
+    n1 = saved + r2 * temp
+    n2 = l1 * temp
+    # r = 3
+    temp = n0 / (r1 + l3)
+    n0 = r1 * temp
+    saved = l3 * temp
+    temp = n1 / (r2 + l2)
+    n1 = saved + r2 * temp
+    saved = l2 * temp
+    temp = n2 / (r3 + l1)
+    n2 = saved + r3 * temp
+    n3 = l1 * temp
+    return span, wp.vec4(n0, n1, n2, n3)
+
+
+@wp.kernel
+def ffd_update_cubic(rest: wp.array(dtype=wp.vec3f), params: wp.array(dtype=wp.vec3f), lung: wp.array(dtype=wp.uint8),
+                     displacement: wp.array2d(dtype=wp.vec4f), n: int, out: wp.array(dtype=wp.vec3f)):
+    """:func:`ffd_update` at degree 3 (the ``nurbs`` default): constant loops, unrolled, and
+    16-byte control reads."""
+    i = wp.tid()
+    u = params[i]
+    patch = int(lung[i])
+    intervals = n - 3
+    su, Nu = cubic_basis_values(u[0], intervals)
+    sv, Nv = cubic_basis_values(u[1], intervals)
+    sw, Nw = cubic_basis_values(u[2], intervals)
+    total = wp.vec4f(0.0, 0.0, 0.0, 0.0)
+    for a in range(4):
+        for b in range(4):
+            row = ((su + a) * n + (sv + b)) * n + sw
+            inner = Nw[0] * displacement[patch, row] + Nw[1] * displacement[patch, row + 1] + \
+                Nw[2] * displacement[patch, row + 2] + Nw[3] * displacement[patch, row + 3]
+            total += (Nu[a] * Nv[b]) * inner
+    out[i] = rest[i] + wp.vec3f(total[0], total[1], total[2])
 
 
 class DeviceLattice:
@@ -90,20 +151,27 @@ class DeviceLattice:
         self.rest = wp.array(np.asarray(rest, np.float32), dtype=wp.vec3f, device=device)
         self.params = wp.array(params, dtype=wp.vec3f, device=device)
         self.lung = wp.array(lung, dtype=wp.uint8, device=device)
-        self.displacement = wp.zeros((len(patches), self.n_control), dtype=wp.vec3f, device=device)
+        # padded to 16 bytes a control point (aligned vector reads); the fourth lane stays 0
+        self.displacement = wp.zeros((len(patches), self.n_control), dtype=wp.vec4f, device=device)
+        self._padded = np.zeros((len(patches), self.n_control, 4), np.float32)
         self.out = wp.empty_like(self.rest)
 
     @property
     def bytes_per_frame(self) -> int:
-        return self.n_vertices * (12 + 12 + 1 + 12)
+        return self.n_vertices * (12 + 12 + 1 + 12)  # the control points stay in cache
 
     def launch(self) -> None:
+        if self.degree == 3:
+            wp.launch(ffd_update_cubic, dim=self.n_vertices,
+                      inputs=[self.rest, self.params, self.lung, self.displacement, self.n, self.out], device=self.device)
+            return
         wp.launch(ffd_update, dim=self.n_vertices, inputs=[self.rest, self.params, self.lung, self.displacement, self.n,
                                                             self.degree, self.out], device=self.device)
 
     def positions(self, displacement: np.ndarray) -> np.ndarray:
         """``(n_vertices, 3)`` float32 positions for control displacements ``(lungs, n_control, 3)``."""
-        self.displacement.assign(np.asarray(displacement, np.float32))
+        self._padded[..., :3] = displacement
+        self.displacement.assign(self._padded)
         self.launch()
         return self.out.numpy()
 
