@@ -12,7 +12,9 @@ about flat from 255 to millions of vertices and as ρ → 1.
 * The hierarchy is built once on the host (pyamg ``smoothed_aggregation_solver``) with Jacobi
   smoothing, so the same V-cycle runs with NumPy/SciPy or with CuPy on a device: every level is
   an SpMV, a diagonal scaling and a few vector updates; the coarsest level is a dense
-  Cholesky solve.
+  Cholesky solve. On a device each of those steps (a sweep, the residual, the prolongated
+  correction) is one fused CSR kernel (:mod:`lungbench.numerics.kernels.csr_cupy`) instead of
+  cuSPARSE's product and three vector passes.
 * :class:`AmgHierarchy` takes an optional near-null space ``B`` (the rigid-body modes of an
   elasticity problem; the constant vector by default) and :func:`pcg` stops on the relative
   residual, so the same hierarchy and cycle serve the elasticity solves (:mod:`.elasticity`).
@@ -90,15 +92,20 @@ class AmgHierarchy:
 
     Parameters: ``K`` ``(n, n)`` SPD CSR; ``device`` ``cpu`` (NumPy/SciPy) or ``cuda[:N]``
     (CuPy); ``sweeps`` Jacobi pre- and post-smoothing sweeps per level; ``near_null`` ``(n, k)``
-    the near-null space the aggregates must represent (None: the constant vector).
+    the near-null space the aggregates must represent (None: the constant vector); ``fused``
+    (a device only) one kernel a cycle step instead of CuPy's product and array operations.
     """
 
-    def __init__(self, K: sp.csr_matrix, device: str = "cpu", sweeps: int = 2, near_null: np.ndarray | None = None):
+    def __init__(self, K: sp.csr_matrix, device: str = "cpu", sweeps: int = 2, near_null: np.ndarray | None = None,
+                 fused: bool = True):
         import pyamg
 
         t0 = time.perf_counter()
         self.device, self.sweeps = device, sweeps
         self.xp, self.xsp = _array_module(device)
+        #: on a device, each step of a cycle is one fused CSR kernel (:mod:`.kernels.csr_cupy`);
+        #: False: CuPy's sparse product and array operations (the form first measured)
+        self.fused = bool(fused) and self.xp is not np
         #: whether the K-cycle may take decisions on the host (see :meth:`_two_fcg_steps`)
         self.host_decisions = self.xp is np
         # pyamg builds the aggregates and the smoothed prolongators only: the smoothers are ours
@@ -134,7 +141,21 @@ class AmgHierarchy:
         """``M`` as a sparse matrix on this hierarchy's device."""
         if self.xp is np:
             return M
+        if self.fused:
+            from lungbench.numerics.kernels.csr_cupy import FusedCsr
+
+            return FusedCsr(M)
         return self.xsp.csr_matrix(M)
+
+    # the steps of a cycle: one fused kernel each on a device, the same expressions elsewhere
+    def _sweep(self, A, x, b, w):
+        return A.sweep(x, b, w) if self.fused else x + w * (b - A @ x)
+
+    def _residual(self, A, x, b):
+        return A.residual(x, b) if self.fused else b - A @ x
+
+    def _add_product(self, base, M, x):
+        return M.add_product(base, x) if self.fused else base + M @ x
 
     def _coarse_solve(self, b):
         if self.xp is np:
@@ -147,13 +168,14 @@ class AmgHierarchy:
         level = self.levels[k]
         if k == len(self.levels) - 1:
             return self._coarse_solve(b)
-        x = level.inv_diag_omega * b
+        w = level.inv_diag_omega
+        x = w * b
         for _ in range(self.sweeps - 1):
-            x = x + level.inv_diag_omega * (b - level.A @ x)
-        residual = b - level.A @ x
-        x = x + level.P @ coarse_solve(level.R @ residual, k + 1)
+            x = self._sweep(level.A, x, b, w)
+        residual = self._residual(level.A, x, b)
+        x = self._add_product(x, level.P, coarse_solve(level.R @ residual, k + 1))
         for _ in range(self.sweeps):
-            x = x + level.inv_diag_omega * (b - level.A @ x)
+            x = self._sweep(level.A, x, b, w)
         return x
 
     def vcycle(self, b, k: int = 0):

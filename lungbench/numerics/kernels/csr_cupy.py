@@ -1,0 +1,114 @@
+"""Fused CSR kernels for the AMG cycle on a CUDA device (CuPy raw kernels).
+
+A Jacobi sweep written with array operations, ``x + w * (b - A @ x)``, is four kernels on a
+device: cuSPARSE's SpMV (with its descriptor and buffer set-up on every call) and three vector
+passes, each reading and writing whole vectors. :class:`FusedCsr` does each step of a cycle in one
+pass over the matrix, a thread a row (a warp a row where rows are long, as in the
+restrictions): the product ``A x``, the residual ``b − A x``, the sweep
+``x + w ⊙ (b − A x)`` and the prolongation ``base + A x``. Rows sum in index order (one thread
+each), so a result does not depend on the launch configuration.
+"""
+from __future__ import annotations
+
+_SOURCE = r"""
+extern "C" __global__ void csr_fused(const int n, const int* __restrict__ indptr, const int* __restrict__ indices,
+                                     const double* __restrict__ data, const double* __restrict__ x,
+                                     const double* __restrict__ b, const double* __restrict__ w,
+                                     double* __restrict__ out, const int mode) {
+    const int i = blockDim.x * blockIdx.x + threadIdx.x;
+    if (i >= n) return;
+    double ax = 0.0;
+    for (int e = indptr[i]; e < indptr[i + 1]; ++e) ax += data[e] * x[indices[e]];
+    if (mode == 0) out[i] = ax;                          // A x
+    else if (mode == 1) out[i] = b[i] - ax;              // b - A x
+    else if (mode == 2) out[i] = x[i] + w[i] * (b[i] - ax);  // a Jacobi sweep
+    else out[i] = b[i] + ax;                             // b + A x (a prolongated correction)
+}
+
+extern "C" __global__ void csr_fused_warp(const int n, const int* __restrict__ indptr,
+                                          const int* __restrict__ indices, const double* __restrict__ data,
+                                          const double* __restrict__ x, const double* __restrict__ b,
+                                          const double* __restrict__ w, double* __restrict__ out, const int mode) {
+    const int lane = threadIdx.x & 31;
+    const int i = (int)((blockDim.x * (long long)blockIdx.x + threadIdx.x) >> 5);
+    if (i >= n) return;  // the whole warp: one row a warp
+    double ax = 0.0;
+    for (int e = indptr[i] + lane; e < indptr[i + 1]; e += 32) ax += data[e] * x[indices[e]];
+    for (int offset = 16; offset > 0; offset >>= 1) ax += __shfl_down_sync(0xffffffffu, ax, offset);
+    if (lane != 0) return;
+    if (mode == 0) out[i] = ax;
+    else if (mode == 1) out[i] = b[i] - ax;
+    else if (mode == 2) out[i] = x[i] + w[i] * (b[i] - ax);
+    else out[i] = b[i] + ax;
+}
+"""
+PRODUCT, RESIDUAL, SWEEP, ADD_PRODUCT = range(4)
+THREADS = 256
+#: rows longer than this on average are summed by a warp each (32 lanes, a fixed-order shuffle
+#: sum) instead of a thread each, whose reads of a long row do not coalesce
+WARP_ROW_MIN_MEAN = 12.0
+#: the two ways of summing a row: a thread a row, a warp a row
+KERNELS = ("thread", "warp")
+_MODULE = None
+
+
+def _kernel(kind: str):
+    global _MODULE
+    if _MODULE is None:
+        import cupy as cp
+
+        _MODULE = cp.RawModule(code=_SOURCE)
+    return _MODULE.get_function("csr_fused" if kind == "thread" else "csr_fused_warp")
+
+
+class FusedCsr:
+    """A CSR matrix on the current CuPy device whose cycle steps are one kernel each.
+
+    ``M`` is a SciPy or CuPy CSR matrix (float64 values; int32 indices on the device).
+    ``M @ x`` works as for a CuPy matrix, so CG's product uses the same kernel. ``kernel``:
+    ``thread`` (a thread a row) or ``warp`` (a warp a row); None picks by the mean row length
+    (:data:`WARP_ROW_MIN_MEAN`). Either sums a row in a fixed order, so results repeat."""
+
+    def __init__(self, M, kernel: str | None = None):
+        import cupy as cp
+        import cupyx.scipy.sparse as xsp
+
+        M = M if isinstance(M, xsp.csr_matrix) else xsp.csr_matrix(M)
+        self.shape = M.shape
+        self.nnz = int(M.nnz)
+        self.indptr = cp.ascontiguousarray(M.indptr, dtype=cp.int32)
+        self.indices = cp.ascontiguousarray(M.indices, dtype=cp.int32)
+        self.data = cp.ascontiguousarray(M.data, dtype=cp.float64)
+        self._cp = cp
+        if kernel is None:
+            kernel = "warp" if self.nnz > WARP_ROW_MIN_MEAN * max(self.shape[0], 1) else "thread"
+        if kernel not in KERNELS:
+            raise ValueError(f"unknown CSR kernel {kernel!r}; valid: {', '.join(KERNELS)}")
+        self.kernel = kernel
+
+    def _launch(self, mode: int, x, b=None, w=None):
+        cp = self._cp
+        n = self.shape[0]
+        out = cp.empty(n, dtype=cp.float64)
+        if n:
+            threads = n if self.kernel == "thread" else 32 * n
+            blocks = (threads + THREADS - 1) // THREADS
+            _kernel(self.kernel)((blocks,), (THREADS,), (cp.int32(n), self.indptr, self.indices, self.data, x,
+                                                         x if b is None else b, x if w is None else w, out,
+                                                         cp.int32(mode)))
+        return out
+
+    def __matmul__(self, x):
+        return self._launch(PRODUCT, x)
+
+    def residual(self, x, b):
+        """``b − A x``."""
+        return self._launch(RESIDUAL, x, b)
+
+    def sweep(self, x, b, w):
+        """``x + w ⊙ (b − A x)``: one weighted Jacobi sweep (``w`` the scaled inverse diagonal)."""
+        return self._launch(SWEEP, x, b, w)
+
+    def add_product(self, base, x):
+        """``base + A x``."""
+        return self._launch(ADD_PRODUCT, x, base)

@@ -1,0 +1,59 @@
+"""The fused CSR kernels of the device AMG cycle (CuPy) against SciPy, and the device AMG solve
+against the direct solve, fused and unfused. Needs CuPy and a CUDA device (skipped otherwise)."""
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+cp = pytest.importorskip("cupy")
+try:
+    _HAS_DEVICE = cp.cuda.runtime.getDeviceCount() > 0
+except Exception:  # noqa: BLE001 - no driver: no device
+    _HAS_DEVICE = False
+pytestmark = pytest.mark.skipif(not _HAS_DEVICE, reason="needs a CUDA device")
+
+
+def _random_csr(n, m, density, seed):
+    rng = np.random.default_rng(seed)
+    M = sp.random(n, m, density=density, random_state=rng, format="csr")
+    M.sum_duplicates()
+    return M
+
+
+@pytest.mark.parametrize("kernel", ["thread", "warp", None])
+@pytest.mark.parametrize("shape, density", [((1000, 1000), 0.01), ((300, 2000), 0.05), ((2000, 300), 0.01),
+                                            ((1, 1), 1.0), ((500, 500), 0.0)])
+def test_each_fused_step_matches_scipy(shape, density, kernel):
+    from lungbench.numerics.kernels.csr_cupy import FusedCsr
+
+    M = _random_csr(*shape, density=density, seed=3)
+    rng = np.random.default_rng(4)
+    x, b, w = rng.normal(size=shape[1]), rng.normal(size=shape[0]), rng.normal(size=shape[0])
+    F = FusedCsr(M, kernel=kernel)
+    assert F.kernel == kernel or (kernel is None and F.kernel == ("warp" if M.nnz > 12 * shape[0] else "thread"))
+    xd, bd, wd = cp.asarray(x), cp.asarray(b), cp.asarray(w)
+    np.testing.assert_allclose(cp.asnumpy(F @ xd), M @ x, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(cp.asnumpy(F.residual(xd, bd)), b - M @ x, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(cp.asnumpy(F.add_product(bd, xd)), b + M @ x, rtol=1e-13, atol=1e-13)
+    if shape[0] == shape[1]:
+        np.testing.assert_allclose(cp.asnumpy(F.sweep(xd, bd, wd)), x + w * (b - M @ x), rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+@pytest.mark.parametrize("cycle", ["K", "V"])
+def test_the_device_amg_solve_matches_the_direct_solve(fused, cycle):
+    from lungbench.geometry.loading import load_mesh
+    from lungbench.numerics import amg, shooting
+    from lungbench.physiology import scenarios
+
+    mesh = load_mesh("phantom:16000")
+    S = scenarios.get("upright").fields(mesh).initial_strain
+    E = shooting.transfer_matrix(mesh.adjacency, S, 1 - 1e-5)
+    K, t = shooting.symmetrized_system(E, S, mesh.adjacency)
+    h = amg.AmgHierarchy(K, device="cuda:0", fused=fused)
+    got = amg.pcg_shot(h, K, t, E, tol=1e-8, cycle=cycle)
+    host = amg.pcg_shot(amg.AmgHierarchy(K), K, t, E, tol=1e-8, cycle=cycle)
+    ref = shooting.solve_direct(E, strain=S, adjacency=mesh.adjacency)
+    assert got.residual <= 1e-8
+    assert np.abs(got.shot - ref.shot).max() / np.abs(ref.shot).max() < 1e-8 / 1e-5
+    # the device runs the host's cycle (the K-cycle in its device form: at most one more iteration)
+    assert abs(got.iterations - host.iterations) <= 1
