@@ -5,8 +5,9 @@ device: cuSPARSE's SpMV (with its descriptor and buffer set-up on every call) an
 passes, each reading and writing whole vectors. :class:`FusedCsr` does each step of a cycle in one
 pass over the matrix, a thread a row (a warp a row where rows are long, as in the
 restrictions): the product ``A x``, the residual ``b − A x``, the sweep
-``x + w ⊙ (b − A x)`` and the prolongation ``base + A x``. Rows sum in index order (one thread
-each), so a result does not depend on the launch configuration.
+``x + w ⊙ (b − A x)`` and the prolongation ``base + A x``. A row sums in a fixed order (in
+index order by one thread; or lane by lane, then a fixed shuffle tree, by one warp), so a result
+repeats bit for bit.
 """
 from __future__ import annotations
 
