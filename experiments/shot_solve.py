@@ -34,6 +34,11 @@ DEFAULTS = {
 }
 
 
+#: the device AMG's two forms of a cycle step (``kernels`` column): one fused CSR kernel, or
+#: CuPy's sparse product and array operations (the form of the first GPU run)
+KERNELS = ("fused", "cupy")
+
+
 def steps(cfg: dict, gpu: bool = False) -> int:
     return len(cfg["gpu_sizes"] if gpu else cfg["sizes"])
 
@@ -91,11 +96,19 @@ def _gpu_rows(cfg: dict, n: int, last_cg: dict) -> list[dict]:
         t0 = time.perf_counter()
         hierarchy = amg.AmgHierarchy(K, device=device)
         setup = time.perf_counter() - t0
-        for cycle in amg.CYCLES:
-            amg.pcg_shot(hierarchy, K, t, E, tol=cfg["tol"], cycle=cycle)  # warm-up: CuPy compiles on first use
-            r = amg.pcg_shot(hierarchy, K, t, E, tol=cfg["tol"], cycle=cycle)
-            rows.append(_row(n, rho_kind, rho, device, "amg", cycle=cycle, status="ok", iterations=r.iterations,
-                             setup_s=setup, seconds=r.seconds, residual=r.residual, levels=hierarchy.n_levels))
+        for kernels in KERNELS:  # the fused cycle steps and CuPy's product and array operations, side by side
+            form = hierarchy.with_fused(kernels == "fused")
+            for cycle in amg.CYCLES:
+                row = dict(cycle=cycle, kernels=kernels, setup_s=setup, levels=hierarchy.n_levels)
+                try:
+                    amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)  # warm-up: CuPy compiles on first use
+                    r = amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)
+                except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
+                    rows.append(_row(n, rho_kind, rho, device, "amg", status="failed", reason=f"{type(exc).__name__}: {exc}",
+                                     **row))
+                    continue
+                rows.append(_row(n, rho_kind, rho, device, "amg", status="ok", iterations=r.iterations,
+                                 seconds=r.seconds, residual=r.residual, **row))
         for solver in ("warp_cg", "cupy_cg"):
             predicted = last_cg.get((solver, rho_kind), 0.0) * 4.0  # the next size is about 4x larger
             if predicted > cfg["gpu_cg_max_seconds"]:
@@ -153,20 +166,26 @@ def run(cfg: dict, out: Path, progress=None, gpu: bool = False) -> None:
             progress.update(1)
 
 
-def solver_labels(df: pd.DataFrame) -> pd.Series:
+def solver_labels(df: pd.DataFrame, device: bool = False) -> pd.Series:
     """``amg-K`` / ``amg-V`` for the AMG rows (a table of an older run, without a ``cycle``
-    column, ran the V-cycle), the solver's name for the others."""
+    column, ran the V-cycle), the solver's name for the others. On a ``device`` table the AMG
+    rows whose steps were CuPy's operations, not the fused kernels, say so (a table without a
+    ``kernels`` column predates the fused kernels)."""
     cycle = df["cycle"] if "cycle" in df.columns else pd.Series("V", index=df.index)
-    return df.solver.where(df.solver != "amg", "amg-" + cycle.fillna("V").astype(str))
+    labels = "amg-" + cycle.fillna("V").astype(str)
+    if device:
+        kernels = df["kernels"].fillna("cupy") if "kernels" in df.columns else pd.Series("cupy", index=df.index)
+        labels = labels.where(kernels != "cupy", labels + " (CuPy ops)")
+    return df.solver.where(df.solver != "amg", labels)
 
 
-def _plot(df: pd.DataFrame, figures: Path, name: str, title: str) -> str:
+def _plot(df: pd.DataFrame, figures: Path, name: str, title: str, device: bool = False) -> str:
     import matplotlib.pyplot as plt
 
     from lungbench.harness.plotting import save
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    ok = df[df.status == "ok"].assign(solver=solver_labels(df))
+    ok = df[df.status == "ok"].assign(solver=solver_labels(df, device))
     for (solver, rho_kind), g in ok.groupby(["solver", "rho_mode"]):
         g = g.sort_values("n_vertices")
         style = "-" if rho_kind == "physical" else "--"
@@ -185,8 +204,8 @@ def _plot(df: pd.DataFrame, figures: Path, name: str, title: str) -> str:
 
 
 def _table(df: pd.DataFrame) -> str:
-    cols = [c for c in ("n_vertices", "rho_mode", "one_minus_rho", "solver", "cycle", "status", "iterations", "setup_s",
-                        "seconds", "residual", "levels") if c in df.columns]
+    cols = [c for c in ("n_vertices", "rho_mode", "one_minus_rho", "solver", "cycle", "kernels", "status", "iterations",
+                        "setup_s", "seconds", "residual", "levels") if c in df.columns]
     return df[cols].to_markdown(index=False, floatfmt=".3g")
 
 
@@ -221,17 +240,17 @@ def report_gpu(folder: Path, figures: Path, card: str) -> str:
     if not path.exists():
         return "No GPU rows."
     df = read_table(path)
-    parts = [_plot(df, figures, "shot_solve_gpu.png", f"shot solve on {card}: AMG-CG (CuPy cycles), Warp CG, CuPy CG"), ""]
-    ok = df[df.status == "ok"].assign(solver=solver_labels(df))
+    parts = [_plot(df, figures, "shot_solve_gpu.png", f"shot solve on {card}: AMG-CG (CuPy cycles), Warp CG, CuPy CG",
+                   device=True), ""]
+    ok = df[df.status == "ok"].assign(solver=solver_labels(df, device=True))
     big = ok[ok.n_vertices == ok.n_vertices.max()]
     for rho_kind in ("fixed", "physical"):
         g = big[big.rho_mode == rho_kind].set_index("solver")
-        for amg_label in ("amg-V", "amg-K"):
-            if amg_label not in g.index:
-                continue
+        for amg_label in sorted((s for s in g.index if s.startswith("amg-")), key=lambda s: (len(s), s[4:5] != "V")):
             a = g.loc[amg_label]
+            form = " (CuPy's operations)" if amg_label.endswith("(CuPy ops)") else ""
             line = (f"At {int(big.n_vertices.max()):,} vertices, {rho_kind} ρ (1 − ρ = {g.one_minus_rho.iloc[0]:.1e}) on {card}: "
-                    f"AMG-CG, {amg_label[-1]}-cycle, {a.seconds * 1e3:.1f} ms ({int(a.iterations)} iterations, "
+                    f"AMG-CG, {amg_label[4]}-cycle{form}, {a.seconds * 1e3:.1f} ms ({int(a.iterations)} iterations, "
                     f"set-up {a.setup_s:.2f} s on the host, once per mesh)")
             for other in ("warp_cg", "cupy_cg"):
                 if other in g.index:

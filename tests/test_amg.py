@@ -38,6 +38,14 @@ def test_each_cycle_matches_the_direct_solve(cycle, host_decisions):
     assert np.abs(got.shot - ref.shot).max() / np.abs(ref.shot).max() < 1e-8 / 1e-5
 
 
+def test_the_host_hierarchy_has_one_form():
+    """Fusing the cycle steps is a device matter: on the host the hierarchy is its own either way."""
+    mesh, S, E = _system(1000, 0.99)
+    K, _ = shooting.symmetrized_system(E, S, mesh.adjacency)
+    h = amg.AmgHierarchy(K)
+    assert not h.fused and h.with_fused(True) is h and h.with_fused(False) is h
+
+
 def test_the_k_cycle_needs_no_more_iterations_than_the_v_cycle_and_is_the_host_default():
     mesh, S, E = _system(16000, 1 - 1e-5)
     K, t = shooting.symmetrized_system(E, S, mesh.adjacency)

@@ -49,7 +49,9 @@ def test_the_device_amg_solve_matches_the_direct_solve(fused, cycle):
     S = scenarios.get("upright").fields(mesh).initial_strain
     E = shooting.transfer_matrix(mesh.adjacency, S, 1 - 1e-5)
     K, t = shooting.symmetrized_system(E, S, mesh.adjacency)
-    h = amg.AmgHierarchy(K, device="cuda:0", fused=fused)
+    built = amg.AmgHierarchy(K, device="cuda:0", fused=fused)
+    h = built.with_fused(not fused).with_fused(fused)  # a round trip between the forms keeps the levels
+    assert h.fused == fused and [lev.A.shape for lev in h.levels] == [lev.A.shape for lev in built.levels]
     got = amg.pcg_shot(h, K, t, E, tol=1e-8, cycle=cycle)
     host = amg.pcg_shot(amg.AmgHierarchy(K), K, t, E, tol=1e-8, cycle=cycle)
     ref = shooting.solve_direct(E, strain=S, adjacency=mesh.adjacency)

@@ -27,7 +27,9 @@ def test_each_gpu_study_names_the_card_of_its_own_run(tmp_path):
     _solve_rows().to_csv(gpu / "shot_solve" / "gpu.csv", index=False)
     write_report(results)
     text = (results / "REPORT.md").read_text()
-    assert "# GPU runs (Card A)" in text and "on Card A: AMG-CG, V-cycle, 90.0 ms" in text and "Run: **" not in text
+    # a table without a kernels column predates the fused kernels: its AMG ran CuPy's operations
+    assert "# GPU runs (Card A)" in text and "on Card A: AMG-CG, V-cycle (CuPy's operations), 90.0 ms" in text
+    assert "Run: **" not in text
     # the same table from another run, on another card: named in its section and in the heading
     (gpu / "shot_solve" / "metadata.json").write_text(json.dumps({"gpu_run": True, "gpu": "Card B", "git_sha": "new",
                                                                    "cpu_count": 16, "cpu": "Xeon", "started": "today"}))
@@ -35,4 +37,14 @@ def test_each_gpu_study_names_the_card_of_its_own_run(tmp_path):
     text = (results / "REPORT.md").read_text()
     assert "# GPU runs (Card B)" in text  # every study with rows came from Card B's run
     assert "Run: **Card B**, 16-core `Xeon` host, git new, started today." in text
-    assert "on Card B: AMG-CG, V-cycle, 90.0 ms" in text and "Card A" not in text.split("# GPU runs")[1].split("From `gpu/`")[0]
+    assert "on Card B: AMG-CG, V-cycle (CuPy's operations), 90.0 ms" in text
+    assert "Card A" not in text.split("# GPU runs")[1].split("From `gpu/`")[0]
+    # the fused kernels and CuPy's operations side by side, each named, against the same CGs
+    rows = _solve_rows().assign(kernels="cupy", cycle="V")
+    fused = rows[rows.solver == "amg"].assign(kernels="fused", seconds=0.03)
+    pd.concat([rows, fused]).to_csv(gpu / "shot_solve" / "gpu.csv", index=False)
+    write_report(results)
+    text = (results / "REPORT.md").read_text()
+    assert "physical ρ (1 − ρ = 1.6e-05) on Card B: AMG-CG, V-cycle, 30.0 ms" in text
+    assert "warp cg 660.0 ms (22.0× AMG)" in text  # the same run's CGs against the fused form
+    assert "AMG-CG, V-cycle (CuPy's operations), 90.0 ms" in text and "warp cg 660.0 ms (7.3× AMG)" in text

@@ -147,6 +147,23 @@ class AmgHierarchy:
             return FusedCsr(M)
         return self.xsp.csr_matrix(M)
 
+    def with_fused(self, fused: bool) -> "AmgHierarchy":
+        """This hierarchy with the device's cycle steps fused or not (CuPy's product and array
+        operations): the same levels, operators and coarse solve; on the host, itself."""
+        import copy
+
+        if self.xp is np or bool(fused) == self.fused:
+            return self
+        from lungbench.numerics.kernels.csr_cupy import FusedCsr
+
+        def convert(M):
+            return None if M is None else (FusedCsr(M) if fused else M.to_cupy())
+
+        other = copy.copy(self)
+        other.fused = bool(fused)
+        other.levels = [_Level(convert(lev.A), lev.inv_diag_omega, convert(lev.P), convert(lev.R)) for lev in self.levels]
+        return other
+
     # the steps of a cycle: one fused kernel each on a device, the same expressions elsewhere
     def _sweep(self, A, x, b, w):
         return A.sweep(x, b, w) if self.fused else x + w * (b - A @ x)

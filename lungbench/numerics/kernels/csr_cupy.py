@@ -99,6 +99,12 @@ class FusedCsr:
                                                          cp.int32(mode)))
         return out
 
+    def to_cupy(self):
+        """The same matrix as a CuPy CSR matrix (no copy of its arrays)."""
+        import cupyx.scipy.sparse as xsp
+
+        return xsp.csr_matrix((self.data, self.indices, self.indptr), shape=self.shape)
+
     def __matmul__(self, x):
         return self._launch(PRODUCT, x)
 
