@@ -1,5 +1,7 @@
 """AMG-preconditioned CG for the shot system: it agrees with the direct solve to the tolerance,
 keeps a near-flat iteration count across resolutions and as ρ → 1, and reuses its hierarchy."""
+import copy
+
 import numpy as np
 import pytest
 
@@ -44,6 +46,41 @@ def test_the_host_hierarchy_has_one_form():
     K, _ = shooting.symmetrized_system(E, S, mesh.adjacency)
     h = amg.AmgHierarchy(K)
     assert not h.fused and h.with_fused(True) is h and h.with_fused(False) is h
+
+
+class _HostFused:
+    """The interface of :class:`lungbench.numerics.kernels.csr_cupy.FusedCsr` in SciPy, each
+    step the host's own expression: a fused hierarchy built from it must repeat the host's
+    solve bit for bit (the wiring of the fused steps, checked where there is no GPU)."""
+
+    def __init__(self, M):
+        self.M, self.shape = M, M.shape
+
+    def __matmul__(self, x):
+        return self.M @ x
+
+    def residual(self, x, b):
+        return b - self.M @ x
+
+    def sweep(self, x, b, w):
+        return x + w * (b - self.M @ x)
+
+    def add_product(self, base, x):
+        return base + self.M @ x
+
+
+@pytest.mark.parametrize("cycle", amg.CYCLES)
+def test_the_fused_steps_are_wired_as_the_host_cycle(cycle):
+    mesh, S, E = _system(16000, 1 - 1e-5)
+    K, t = shooting.symmetrized_system(E, S, mesh.adjacency)
+    h = amg.AmgHierarchy(K)
+    h.host_decisions = False  # the device form of the K-cycle
+    fused = copy.copy(h)
+    fused.fused = True
+    wrap = (lambda M: None if M is None else _HostFused(M))
+    fused.levels = [amg._Level(wrap(lev.A), lev.inv_diag_omega, wrap(lev.P), wrap(lev.R)) for lev in h.levels]
+    ref, got = (amg.pcg_shot(x, None, t, E, tol=1e-8, cycle=cycle) for x in (h, fused))
+    assert got.iterations == ref.iterations and np.array_equal(got.shot, ref.shot)
 
 
 def test_the_k_cycle_needs_no_more_iterations_than_the_v_cycle_and_is_the_host_default():
