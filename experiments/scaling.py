@@ -122,7 +122,8 @@ def _kernel_rows(cfg, progress, out: Path) -> list[dict]:
     rows, started, last = [], _clock(), None
     for n in cfg["sizes"]:
         spent = _clock() - started
-        # a size's wall time grows about in proportion to it (the measured rows' wall_*_s)
+        # a size's wall time grows about in proportion to it (the measured rows' wall_*_s); the
+        # first size's includes the kernels' compiles, so the prediction starts from the second
         predicted = 0.0 if last is None else last[1] * n / last[0]
         if rows and spent + predicted > cfg["kernel_max_seconds"]:  # the first size always runs
             rows.append({"n_vertices": n, "status": "skipped",
@@ -142,7 +143,8 @@ def _kernel_rows(cfg, progress, out: Path) -> list[dict]:
         row.update(_rival_kernels(cfg, mesh, row["precombined_s"], wall))
         row.update(wall.columns())
         rows.append({"status": "ok", **row})
-        last = (n, sum(wall.seconds.values()))
+        if len(rows) > 1:
+            last = (n, sum(wall.seconds.values()))
         write_table(out, rows)
         if progress is not None:
             progress.update(1)

@@ -34,9 +34,10 @@ DEFAULTS = {
 }
 
 
-#: the device AMG's two forms of a cycle step (``kernels`` column): one fused CSR kernel, or
-#: CuPy's sparse product and array operations (the form of the first GPU run)
-KERNELS = ("fused", "cupy")
+#: the device AMG's two forms of a cycle step (``kernels`` column): CuPy's sparse product and
+#: array operations (the form of the first GPU run), or one fused CSR kernel (run second: a
+#: fault of the new kernels cannot take the measured form's rows with it)
+KERNELS = ("cupy", "fused")
 
 
 def steps(cfg: dict, gpu: bool = False) -> int:
@@ -96,11 +97,11 @@ def _gpu_rows(cfg: dict, n: int, last_cg: dict) -> list[dict]:
         t0 = time.perf_counter()
         hierarchy = amg.AmgHierarchy(K, device=device)
         setup = time.perf_counter() - t0
-        for kernels in KERNELS:  # the fused cycle steps and CuPy's product and array operations, side by side
-            form = hierarchy.with_fused(kernels == "fused")
+        for kernels in KERNELS:  # CuPy's product and array operations and the fused cycle steps, side by side
             for cycle in amg.CYCLES:
                 row = dict(cycle=cycle, kernels=kernels, setup_s=setup, levels=hierarchy.n_levels)
                 try:
+                    form = hierarchy.with_fused(kernels == "fused")
                     amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)  # warm-up: CuPy compiles on first use
                     r = amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)
                 except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
@@ -240,7 +241,7 @@ def report_gpu(folder: Path, figures: Path, card: str) -> str:
     if not path.exists():
         return "No GPU rows."
     df = read_table(path)
-    parts = [_plot(df, figures, "shot_solve_gpu.png", f"shot solve on {card}: AMG-CG (CuPy cycles), Warp CG, CuPy CG",
+    parts = [_plot(df, figures, "shot_solve_gpu.png", f"shot solve on {card}: AMG-CG (cycles on the device), Warp CG, CuPy CG",
                    device=True), ""]
     ok = df[df.status == "ok"].assign(solver=solver_labels(df, device=True))
     big = ok[ok.n_vertices == ok.n_vertices.max()]

@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 
@@ -65,19 +66,19 @@ def test_scaling_gpu_part_runs_on_the_warp_cpu_device(tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match="kernel_max_seconds must be zero .* or more, got -5"):
         scaling.steps({**cfg, "kernel_max_seconds": -5.0}, gpu=True)
     # a size that would take the table past its budget (its time so far plus the last size's,
-    # scaled by the size) is left out before it starts; on a clock where every part takes 1 s
+    # scaled by the size; from the second size on, as the first includes the compiles) is left
+    # out before it starts; on a clock where every part takes 1 s
     ticks = iter(range(10**6))
     monkeypatch.setattr(scaling, "_clock", lambda: float(next(ticks)))
-    cfg.update(kernel_max_seconds=40.0)
-    scaling.run(cfg, tmp_path / "predicted", gpu=True)
-    kernel = read_table(tmp_path / "predicted" / "kernel.csv")
+    sizes = {"sizes": [255, 1000, 4000]}
+    kernel = pd.DataFrame(scaling._kernel_rows({**cfg, **sizes, "kernel_max_seconds": 60.0}, None, tmp_path / "k1.csv"))
     parts = kernel.filter(like="wall_").iloc[0].sum()
     assert parts == 8  # mesh, prepare, update, nurbs (2), springs (2 set-up, 1 timing): 1 s each
-    assert list(kernel.status) == ["ok", "skipped"]
-    assert f"would take about {parts * 1000 / 255:.0f} s more" in kernel.reason.iloc[1]  # under 40 s alone
-    cfg.update(kernel_max_seconds=60.0)
-    scaling.run(cfg, tmp_path / "in_budget", gpu=True)
-    assert list(read_table(tmp_path / "in_budget" / "kernel.csv").status) == ["ok", "ok"]
+    assert list(kernel.status) == ["ok", "ok", "skipped"]  # 1000 unpredicted; 4000 predicted from 1000
+    assert f"would take about {parts * 4000 / 1000:.0f} s more" in kernel.reason.iloc[2]
+    ticks = iter(range(10**6))
+    kernel = pd.DataFrame(scaling._kernel_rows({**cfg, **sizes, "kernel_max_seconds": 80.0}, None, tmp_path / "k2.csv"))
+    assert list(kernel.status) == ["ok", "ok", "ok"]
     timed, left_out = scaling.read_kernel_table(tmp_path / "budget" / "kernel.csv")
     assert list(timed.n_vertices) == [255] and left_out[0].startswith("1,000 vertices: skipped")
     text = scaling.report_gpu(tmp_path, tmp_path / "figures", "a test card")

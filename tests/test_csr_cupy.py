@@ -50,12 +50,15 @@ def test_the_device_amg_solve_matches_the_direct_solve(fused, cycle):
     E = shooting.transfer_matrix(mesh.adjacency, S, 1 - 1e-5)
     K, t = shooting.symmetrized_system(E, S, mesh.adjacency)
     built = amg.AmgHierarchy(K, device="cuda:0", fused=fused)
+    assert built.fused == fused
     h = built.with_fused(not fused).with_fused(fused)  # a round trip between the forms keeps the levels
     assert h.fused == fused and [lev.A.shape for lev in h.levels] == [lev.A.shape for lev in built.levels]
     got = amg.pcg_shot(h, K, t, E, tol=1e-8, cycle=cycle)
-    host = amg.pcg_shot(amg.AmgHierarchy(K), K, t, E, tol=1e-8, cycle=cycle)
+    on_host = amg.AmgHierarchy(K)
+    on_host.host_decisions = False  # the K-cycle in the form a device runs
+    host = amg.pcg_shot(on_host, K, t, E, tol=1e-8, cycle=cycle)
     ref = shooting.solve_direct(E, strain=S, adjacency=mesh.adjacency)
     assert got.residual <= 1e-8
     assert np.abs(got.shot - ref.shot).max() / np.abs(ref.shot).max() < 1e-8 / 1e-5
-    # the device runs the host's cycle (the K-cycle in its device form: at most one more iteration)
+    # the device runs the host's cycle (the same form): the counts differ by rounding at most
     assert abs(got.iterations - host.iterations) <= 1

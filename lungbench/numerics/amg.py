@@ -13,8 +13,8 @@ about flat from 255 to millions of vertices and as ρ → 1.
   smoothing, so the same V-cycle runs with NumPy/SciPy or with CuPy on a device: every level is
   an SpMV, a diagonal scaling and a few vector updates; the coarsest level is a dense
   Cholesky solve. On a device each of those steps (a sweep, the residual, the prolongated
-  correction) is one fused CSR kernel (:mod:`lungbench.numerics.kernels.csr_cupy`) instead of
-  cuSPARSE's product and three vector passes.
+  correction) can be one fused CSR kernel (:mod:`lungbench.numerics.kernels.csr_cupy`) instead
+  of cuSPARSE's product and three vector passes (``fused``; :data:`FUSED_BY_DEFAULT`).
 * :class:`AmgHierarchy` takes an optional near-null space ``B`` (the rigid-body modes of an
   elasticity problem; the constant vector by default) and :func:`pcg` stops on the relative
   residual, so the same hierarchy and cycle serve the elasticity solves (:mod:`.elasticity`).
@@ -47,6 +47,9 @@ from lungbench.core.errors import NumericalFailure, UserError
 SMOOTHER_OMEGA = 4.0 / 3.0
 #: the coarsest level is solved densely once it has at most this many unknowns
 MAX_COARSE = 500
+#: whether a device hierarchy fuses its cycle steps unless told (``fused=``): not until the fused
+#: kernels have run on a card (``shot_solve --gpu`` times both forms; tests/test_csr_cupy.py)
+FUSED_BY_DEFAULT = False
 #: the cycles (module docstring) and the default of each kind of device
 CYCLES = ("K", "V")
 #: a K-cycle's second inner step is skipped when the first leaves at most this fraction of the
@@ -93,11 +96,12 @@ class AmgHierarchy:
     Parameters: ``K`` ``(n, n)`` SPD CSR; ``device`` ``cpu`` (NumPy/SciPy) or ``cuda[:N]``
     (CuPy); ``sweeps`` Jacobi pre- and post-smoothing sweeps per level; ``near_null`` ``(n, k)``
     the near-null space the aggregates must represent (None: the constant vector); ``fused``
-    (a device only) one kernel a cycle step instead of CuPy's product and array operations.
+    (a device only) one kernel a cycle step instead of CuPy's product and array operations
+    (None: :data:`FUSED_BY_DEFAULT`).
     """
 
     def __init__(self, K: sp.csr_matrix, device: str = "cpu", sweeps: int = 2, near_null: np.ndarray | None = None,
-                 fused: bool = True):
+                 fused: bool | None = None):
         import pyamg
 
         t0 = time.perf_counter()
@@ -105,7 +109,7 @@ class AmgHierarchy:
         self.xp, self.xsp = _array_module(device)
         #: on a device, each step of a cycle is one fused CSR kernel (:mod:`.kernels.csr_cupy`);
         #: False: CuPy's sparse product and array operations (the form first measured)
-        self.fused = bool(fused) and self.xp is not np
+        self.fused = bool(FUSED_BY_DEFAULT if fused is None else fused) and self.xp is not np
         #: whether the K-cycle may take decisions on the host (see :meth:`_two_fcg_steps`)
         self.host_decisions = self.xp is np
         # pyamg builds the aggregates and the smoothed prolongators only: the smoothers are ours

@@ -87,9 +87,18 @@ class FusedCsr:
             raise ValueError(f"unknown CSR kernel {kernel!r}; valid: {', '.join(KERNELS)}")
         self.kernel = kernel
 
+    def _vector(self, v, length: int, what: str):
+        v = self._cp.ascontiguousarray(v, dtype=self._cp.float64)  # a no-op for the cycle's own vectors
+        if v.shape != (length,):
+            raise ValueError(f"FusedCsr {self.shape}: {what} has shape {v.shape}, expected ({length},)")
+        return v
+
     def _launch(self, mode: int, x, b=None, w=None):
         cp = self._cp
         n = self.shape[0]
+        x = self._vector(x, self.shape[1], "x")
+        b = None if b is None else self._vector(b, n, "b")
+        w = None if w is None else self._vector(w, n, "w")
         out = cp.empty(n, dtype=cp.float64)
         if n:
             threads = n if self.kernel == "thread" else 32 * n

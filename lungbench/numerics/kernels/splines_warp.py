@@ -170,6 +170,10 @@ class DeviceLattice:
 
     def positions(self, displacement: np.ndarray) -> np.ndarray:
         """``(n_vertices, 3)`` float32 positions for control displacements ``(lungs, n_control, 3)``."""
+        displacement = np.asarray(displacement, np.float32)
+        if displacement.shape != self._padded[..., :3].shape:
+            raise ValueError(f"control displacements of shape {displacement.shape}; this lattice takes "
+                             f"{self._padded[..., :3].shape} (lungs, control points, 3)")
         self._padded[..., :3] = displacement
         self.displacement.assign(self._padded)
         self.launch()
