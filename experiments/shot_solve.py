@@ -167,15 +167,21 @@ def run(cfg: dict, out: Path, progress=None, gpu: bool = False) -> None:
             progress.update(1)
 
 
+def _amg_form(df: pd.DataFrame) -> tuple[pd.Series, pd.Series]:
+    """``(cycle, kernels)`` of every row: a table of an older run, without a ``cycle`` column, ran
+    the V-cycle, and one without a ``kernels`` column predates the fused kernels (CuPy's)."""
+    def column(name, old):
+        return df[name].fillna(old).astype(str) if name in df.columns else pd.Series(old, index=df.index)
+
+    return column("cycle", "V"), column("kernels", "cupy")
+
+
 def solver_labels(df: pd.DataFrame, device: bool = False) -> pd.Series:
-    """``amg-K`` / ``amg-V`` for the AMG rows (a table of an older run, without a ``cycle``
-    column, ran the V-cycle), the solver's name for the others. On a ``device`` table the AMG
-    rows whose steps were CuPy's operations, not the fused kernels, say so (a table without a
-    ``kernels`` column predates the fused kernels)."""
-    cycle = df["cycle"] if "cycle" in df.columns else pd.Series("V", index=df.index)
-    labels = "amg-" + cycle.fillna("V").astype(str)
+    """``amg-K`` / ``amg-V`` for the AMG rows, the solver's name for the others. On a ``device``
+    table the AMG rows whose steps were CuPy's operations, not the fused kernels, say so."""
+    cycle, kernels = _amg_form(df)
+    labels = "amg-" + cycle
     if device:
-        kernels = df["kernels"].fillna("cupy") if "kernels" in df.columns else pd.Series("cupy", index=df.index)
         labels = labels.where(kernels != "cupy", labels + " (CuPy ops)")
     return df.solver.where(df.solver != "amg", labels)
 
@@ -243,15 +249,18 @@ def report_gpu(folder: Path, figures: Path, card: str) -> str:
     df = read_table(path)
     parts = [_plot(df, figures, "shot_solve_gpu.png", f"shot solve on {card}: AMG-CG (cycles on the device), Warp CG, CuPy CG",
                    device=True), ""]
-    ok = df[df.status == "ok"].assign(solver=solver_labels(df, device=True))
+    cycle, kernels = _amg_form(df)
+    ok = df.assign(cycle=cycle, kernels=kernels)[df.status == "ok"]
     big = ok[ok.n_vertices == ok.n_vertices.max()]
     for rho_kind in ("fixed", "physical"):
-        g = big[big.rho_mode == rho_kind].set_index("solver")
-        for amg_label in sorted((s for s in g.index if s.startswith("amg-")), key=lambda s: (len(s), s[4:5] != "V")):
-            a = g.loc[amg_label]
-            form = " (CuPy's operations)" if amg_label.endswith("(CuPy ops)") else ""
-            line = (f"At {int(big.n_vertices.max()):,} vertices, {rho_kind} ρ (1 − ρ = {g.one_minus_rho.iloc[0]:.1e}) on {card}: "
-                    f"AMG-CG, {amg_label[4]}-cycle{form}, {a.seconds * 1e3:.1f} ms ({int(a.iterations)} iterations, "
+        rows = big[big.rho_mode == rho_kind]
+        g = rows[rows.solver != "amg"].set_index("solver")
+        amg_rows = rows[rows.solver == "amg"]  # the fused form first, then CuPy's; the V-cycle first in each
+        amg_rows = amg_rows.iloc[np.lexsort(((amg_rows.cycle != "V").values, (amg_rows.kernels == "cupy").values))]
+        for a in amg_rows.itertuples():
+            form = " (CuPy's operations)" if a.kernels == "cupy" else ""
+            line = (f"At {int(big.n_vertices.max()):,} vertices, {rho_kind} ρ (1 − ρ = {rows.one_minus_rho.iloc[0]:.1e}) on {card}: "
+                    f"AMG-CG, {a.cycle}-cycle{form}, {a.seconds * 1e3:.1f} ms ({int(a.iterations)} iterations, "
                     f"set-up {a.setup_s:.2f} s on the host, once per mesh)")
             for other in ("warp_cg", "cupy_cg"):
                 if other in g.index:
