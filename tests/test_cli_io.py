@@ -1,6 +1,7 @@
 """Mesh in, breathing lung out: exports read back, two lungs, every SPEC §9 refusal, plugins,
 interrupt and resume, and fuzzed meshes and configs."""
 import os
+from pathlib import Path
 import subprocess
 import sys
 import textwrap
@@ -138,42 +139,60 @@ def test_unknown_config_key_lists_the_valid_ones():
         validated({"a": 1, "c": 2}, {"a": 1, "b": 2}, "x.toml")
 
 
-def test_a_plugin_method_works_in_every_command(tmp_path):
-    site = tmp_path / "site"
-    (site / "balloon_plugin").mkdir(parents=True)
-    (site / "balloon_plugin" / "__init__.py").write_text(textwrap.dedent('''
-        from lungbench.numerics.directions import radial
-        from lungbench.numerics.linear_motion import LinearMotion
-        from lungbench.contract.method import Method
+def _readme_plugin() -> str:
+    """The README's "Add a method" example as a plugin module: its class, without ``@register``
+    (an entry point registers a plugin), so the README's example is what this test installs."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme[readme.index("## Add a method"):]
+    code = section[section.index("```python") + len("```python"):]
+    code = code[:code.index("```")]
+    lines = [line for line in code.splitlines() if line.strip() != "@register" and "import register" not in line]
+    assert len(lines) < len(code.splitlines()), "the README's example no longer registers itself with @register"
+    return "\n".join(lines) + "\n"
 
-        class Balloon(Method):
-            name = "balloon"
-            description = "every vertex moves along its radial direction"
-            parameters = {"volume_control": ["exact", "sav"]}
 
-            def prepare(self, mesh, scenario):
-                self.motion = LinearMotion.for_mesh(mesh, radial(mesh), self.params["volume_control"], scenario)
-
-            def frame(self, target_volume):
-                return self.motion.frame(target_volume)
-        '''))
-    dist = site / "balloon_plugin-1.0.dist-info"
+def _install_plugin(site: Path, module: str, source: str) -> dict:
+    """A plugin package ``module`` (an entry point ``balloon``) in a site folder; the CLI's env."""
+    (site / module).mkdir(parents=True)
+    (site / module / "__init__.py").write_text(source)
+    dist = site / f"{module}-1.0.dist-info"
     dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: balloon-plugin\nVersion: 1.0\n")
-    (dist / "entry_points.txt").write_text("[lungbench.methods]\nballoon = balloon_plugin:Balloon\n")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])}
+    (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {module.replace('_', '-')}\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text(f"[lungbench.methods]\nballoon = {module}:Balloon\n")
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])}
 
-    def cli(*args):
-        return subprocess.run([sys.executable, "-m", "lungbench", *args], capture_output=True, text=True, env=env)
 
-    listed = cli("methods")
-    assert listed.returncode == 0 and "balloon" in listed.stdout, listed.stderr
+def _cli(env, *args):
+    return subprocess.run([sys.executable, "-m", "lungbench", *args], capture_output=True, text=True, env=env)
+
+
+def test_the_readme_plugin_method_works_in_every_command(tmp_path):
+    env = _install_plugin(tmp_path / "site", "balloon_plugin", _readme_plugin())
+    listed = _cli(env, "methods")
+    assert listed.returncode == 0 and "balloon" in listed.stdout and not listed.stderr, listed.stderr
     out = tmp_path / "run"
-    p = cli("deform", "--mesh", "phantom:255", "--method", "balloon", "--param", "volume_control=sav", "--out", str(out))
+    p = _cli(env, "deform", "--mesh", "phantom:255", "--method", "balloon", "--param", "volume_control=sav",
+             "--out", str(out))
     assert p.returncode == 0, p.stderr
     assert pd.read_csv(out / "metrics.csv").status.eq("ok").all()
-    p = cli("deform", "--mesh", "phantom:255", "--method", "balloon", "--param", "nope=1", "--out", str(out))
+    p = _cli(env, "deform", "--mesh", "phantom:255", "--method", "balloon", "--param", "nope=1", "--out", str(out))
     assert p.returncode == 2 and "valid: volume_control" in p.stderr
+
+
+def test_a_broken_plugin_leaves_the_built_in_methods_working(tmp_path):
+    env = _install_plugin(tmp_path / "site", "broken_plugin", "from lungbench.no_such_module import Method\n")
+    listed = _cli(env, "methods")
+    assert listed.returncode == 0 and "southwell" in listed.stdout and "balloon" not in listed.stdout
+    assert listed.stderr.strip().splitlines() == [
+        "lungbench: warning: could not load plugin method 'balloon' (broken_plugin:Balloon): "
+        "No module named 'lungbench.no_such_module'"]
+    p = _cli(env, "deform", "--mesh", "phantom:255", "--method", "southwell", "--out", str(tmp_path / "ok"))
+    assert p.returncode == 0, p.stderr
+    p = _cli(env, "deform", "--mesh", "phantom:255", "--method", "balloon", "--out", str(tmp_path / "no"))
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip().splitlines() == ["lungbench: error: could not load plugin method 'balloon' "
+                                             "(broken_plugin:Balloon): No module named 'lungbench.no_such_module'"]
+    assert not (tmp_path / "no").exists()
 
 
 def test_interrupted_bench_resumes_to_the_same_rows(tmp_path):

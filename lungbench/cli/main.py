@@ -41,6 +41,8 @@ def cmd_methods(args) -> int:
         if args.verbose_params:
             for key, values in cls.parameters.items():
                 print(f"{'':<14}   {key} = {values[0]!r}  (grid: {', '.join(map(str, values))})")
+    for why in registry.broken().values():  # listed, not fatal: the other methods still work
+        print(f"lungbench: warning: {why}", file=sys.stderr)
     return 0
 
 

@@ -28,6 +28,7 @@ class Registry(Generic[T]):
                  collect: Callable[[object], dict[str, T]] | None = None):
         self.kind, self.package, self.group, self.check, self.collect = kind, package, group, check, collect
         self._entries: dict[str, T] = {}
+        self.broken: dict[str, str] = {}  # plugin name -> why it could not be loaded
         self._discovered = False
 
     def register(self, name: str, entry: T) -> T:
@@ -51,10 +52,12 @@ class Registry(Generic[T]):
         for ep in entry_points(group=self.group) if self.group else ():
             try:
                 entry = ep.load()
-            except Exception as exc:  # a broken plugin must not take the built-ins down
-                raise UserError(f"could not load plugin {self.kind} {ep.name!r} ({ep.value}): {exc}") from exc
-            if self.check is not None:
-                entry = self.check(ep.name, entry)
+                if self.check is not None:
+                    entry = self.check(ep.name, entry)
+            except Exception as exc:  # a broken plugin must not take the built-ins down: it is
+                # refused when it is asked for, and listed as broken
+                self.broken[ep.name] = f"could not load plugin {self.kind} {ep.name!r} ({ep.value}): {exc}"
+                continue
             self._entries.setdefault(getattr(entry, "name", None) or ep.name, entry)
 
     def available(self) -> dict[str, T]:
@@ -63,6 +66,8 @@ class Registry(Generic[T]):
 
     def get(self, name: str) -> T:
         entries = self.available()
+        if name not in entries and name in self.broken:
+            raise UserError(self.broken[name])
         if name not in entries:
             raise unknown_name(self.kind, name, entries)
         return entries[name]
