@@ -66,6 +66,25 @@ def test_unknown_config_keys_are_listed_with_the_valid_ones(tmp_path):
     assert p.returncode == 2 and "unknown experiment(s) nostudy" in p.stderr and "stiffness" in p.stderr
 
 
+def test_a_config_mesh_that_cannot_load_is_refused_before_any_study_runs(tmp_path):
+    """A later study's bad mesh (a missing file, a phantom out of range, a bad irregular form) is
+    refused at once, in one line, with the key that names it; nothing is written, and an earlier
+    bench's output in the folder is untouched."""
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "metadata.json").write_text("{}")
+    for setting, words in [('stiffness.mesh="nope.stl"', "stiffness.toml: mesh: nope.stl: no such file"),
+                           ('accuracy.meshes=["anatomical:255", "phantom:10"]',
+                            "accuracy.toml: meshes: phantom size 10 is out of range"),
+                           ('meshes.direction_meshes=["irregular:anatomical:1000:x"]',
+                            "meshes.toml: direction_meshes: bad irregular mesh reference")]:
+        p = subprocess.run([sys.executable, "-m", "lungbench", "bench", "--smoke", "--set", setting, "--out", str(out)],
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2 and words in p.stderr, p.stderr
+        assert len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr, p.stderr
+        assert sorted(f.name for f in out.iterdir()) == ["metadata.json"] and (out / "metadata.json").read_text() == "{}"
+
+
 def test_only_into_a_full_bench_keeps_the_other_timings_and_says_where_they_came_from(tmp_path):
     """`bench --only X` into the folder of a whole bench: the other studies' wall times stay in
     timings.json, and the metadata names the run they came from."""

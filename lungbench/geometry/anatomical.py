@@ -150,13 +150,19 @@ def _sphere(n: int):
     return cached_sphere_triangulation(n)  # shared with phantom:N, checked on read
 
 
+def check_size(n_vertices) -> int:
+    """``n_vertices`` as an int, refused (a :class:`UserError`) outside the anatomical phantom's range."""
+    n = int(n_vertices)
+    if not MIN_VERTICES <= n <= MAX_VERTICES:
+        raise UserError(f"anatomical phantom size {n} is out of range; use {MIN_VERTICES} to {MAX_VERTICES} vertices")
+    return n
+
+
 def anatomical_lung(n_vertices: int = 2_000, side: str = "right") -> Mesh:
     """The anatomical lung with exactly ``n_vertices`` vertices, in RAS millimetres."""
     if side not in SIDES:
         raise UserError(f"unknown lung side {side!r}; valid sides: {', '.join(SIDES)}")
-    n = int(n_vertices)
-    if not MIN_VERTICES <= n <= MAX_VERTICES:
-        raise UserError(f"anatomical phantom size {n} is out of range; use {MIN_VERTICES} to {MAX_VERTICES} vertices")
+    n = check_size(n_vertices)
     u, faces = _sphere(n)
     s = SHAPES[side]
     vertices = _place(local_points(u, s), side, s)

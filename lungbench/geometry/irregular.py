@@ -186,13 +186,8 @@ _VERSION = "1"
 _CACHE_FROM = 20_000
 
 
-def load_irregular(ref: str, load) -> Mesh:
-    """The mesh of ``irregular:<mesh>:<N>[:<seed>]``: ``load(f"<mesh>:{2N}")`` collapsed to
-    half its vertices (N for one lung) with ``seed`` (default 0). ``load`` is the loader of
-    plain references (:func:`lungbench.geometry.loading.load_mesh`). Meshes of 20 000 vertices
-    or more are cached on disk, keyed by the base mesh's content."""
-    from lungbench.core.files import atomic_savez, read_checked_npz, user_cache_dir
-
+def parse_irregular(ref: str) -> tuple[str, int, int]:
+    """``(base kind, N, seed)`` of ``irregular:<mesh>:<N>[:<seed>]``; a bad one is refused."""
     match = IRREGULAR.match(ref)
     if not match:
         raise UserError(f"bad irregular mesh reference {ref!r}; use irregular:<mesh>:<N>[:<seed>], "
@@ -200,6 +195,17 @@ def load_irregular(ref: str, load) -> Mesh:
     kind, n, seed = match.group(1), int(match.group(2)), int(match.group(3) or 0)
     if n < 20:
         raise UserError(f"irregular mesh size {n} is too small; use 20 vertices or more")
+    return kind, n, seed
+
+
+def load_irregular(ref: str, load) -> Mesh:
+    """The mesh of ``irregular:<mesh>:<N>[:<seed>]``: ``load(f"<mesh>:{2N}")`` collapsed to
+    half its vertices (N for one lung) with ``seed`` (default 0). ``load`` is the loader of
+    plain references (:func:`lungbench.geometry.loading.load_mesh`). Meshes of 20 000 vertices
+    or more are cached on disk, keyed by the base mesh's content."""
+    from lungbench.core.files import atomic_savez, read_checked_npz, user_cache_dir
+
+    kind, n, seed = parse_irregular(ref)
     base = load(f"{kind}:{2 * n}")
     target = base.n_vertices // 2
     name = f"irregular:{kind}:{n}:{seed}"

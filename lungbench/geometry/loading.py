@@ -31,6 +31,7 @@ from lungbench.core.files import note
 from lungbench.geometry.intersections import MAX_FACES as SELF_INTERSECTION_MAX_FACES, self_intersections
 from lungbench.geometry.surface import signed_volume
 from lungbench.geometry.mesh import Mesh
+from lungbench.geometry import anatomical, phantom
 from lungbench.geometry.phantom import lung_phantom
 from lungbench.geometry.anatomical import anatomical_lung, anatomical_pair
 from lungbench.geometry.orientation import INTERNAL, is_mirror, orientation_matrix, to_ras
@@ -100,17 +101,49 @@ def _load_reference(ref: str, units: str = "mm") -> Mesh:
         if match.group(1) == "-pair":
             return anatomical_pair(n)
         return anatomical_lung(n, "left" if match.group(1) == "-left" else "right")
+    _refuse_bad_generated(ref)
+    if ref.startswith("irregular:"):  # a mesh ref remeshed irregularly (lungbench.geometry.irregular)
+        from lungbench.geometry.irregular import load_irregular
+
+        return load_irregular(ref, load_mesh)
+    return read_mesh_file(ref, units)
+
+
+def _refuse_bad_generated(ref: str) -> None:
+    """A reference that starts like a generated mesh but does not parse is refused with the forms."""
     if ref.startswith("anatomical"):
         raise UserError(f"bad anatomical reference {ref!r}; use anatomical:N, anatomical-left:N or "
                         "anatomical-pair:N (N vertices a lung), e.g. anatomical:2000")
     if ref.startswith("phantom"):
         raise UserError(f"bad phantom reference {ref!r}; use phantom:N, phantom-left:N or phantom-pair:N, "
                         "e.g. phantom:255")
-    if ref.startswith("irregular:"):  # a mesh ref remeshed irregularly (lungbench.geometry.irregular)
-        from lungbench.geometry.irregular import load_irregular
 
-        return load_irregular(ref, load_mesh)
-    return read_mesh_file(ref, units)
+
+def check_reference(ref: str) -> None:
+    """Refuse a mesh reference that :func:`load_mesh` would refuse for its form alone (a bad
+    ``phantom:N``, a size out of range, a missing file), without building or reading the mesh:
+    the bench checks its configs' meshes this way before any work."""
+    ref = str(ref)
+    for pattern, kind, default in ((PHANTOM, phantom, 255), (ANATOMICAL, anatomical, 2000)):
+        match = pattern.match(ref)
+        if match:
+            kind.check_size(match.group(2) or default)
+            return
+    _refuse_bad_generated(ref)
+    if ref.startswith("irregular:"):
+        from lungbench.geometry.irregular import parse_irregular
+
+        base, n, _ = parse_irregular(ref)
+        check_reference(f"{base}:{2 * n}")
+        return
+    _check_file(Path(ref), ref)
+
+
+def _check_file(p: Path, path: str) -> None:
+    if not p.exists():
+        raise MeshError(f"{path}: no such file; give a mesh file or phantom:N")
+    if p.is_dir():
+        raise MeshError(f"{path}: is a directory; give a mesh file")
 
 
 _UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -181,10 +214,7 @@ def read_mesh_file(path: str, units: str | None = "mm") -> Mesh:
     units = units or "mm"
     if units not in _UNITS:
         raise UserError(f"unknown units {units!r}; valid: {', '.join(_UNITS)}")
-    if not p.exists():
-        raise MeshError(f"{path}: no such file; give a mesh file or phantom:N")
-    if p.is_dir():
-        raise MeshError(f"{path}: is a directory; give a mesh file")
+    _check_file(p, path)
     check_memory(estimate_vertices(p), what=f"{path}: about")  # before the read, from header and size
     chatter = io.StringIO()  # meshio prints its own messages (and exits on some broken files)
     try:

@@ -218,6 +218,14 @@ def cached_sphere_triangulation(n: int) -> tuple[np.ndarray, np.ndarray]:
     return u, faces
 
 
+def check_size(n_vertices) -> int:
+    """``n_vertices`` as an int, refused (a :class:`UserError`) outside the phantom's range."""
+    n = int(n_vertices)
+    if not MIN_VERTICES <= n <= MAX_VERTICES:
+        raise UserError(f"phantom size {n} is out of range; use {MIN_VERTICES} to {MAX_VERTICES} vertices")
+    return n
+
+
 def lung_phantom(n_vertices: int = 255, side: str = "right") -> Mesh:
     """The phantom lung with exactly ``n_vertices`` vertices.
 
@@ -229,11 +237,7 @@ def lung_phantom(n_vertices: int = 255, side: str = "right") -> Mesh:
     """
     if side not in SIDES:
         raise UserError(f"unknown phantom side {side!r}; valid sides: {', '.join(SIDES)}")
-    n = int(n_vertices)
-    if not MIN_VERTICES <= n <= MAX_VERTICES:
-        raise UserError(
-            f"phantom size {n} is out of range; use {MIN_VERTICES} to {MAX_VERTICES} vertices"
-        )
+    n = check_size(n_vertices)
     name = f"phantom:{n}" if side == "right" else f"phantom-left:{n}"
     u, faces = cached_sphere_triangulation(n)
     vertices = _to_ras(u * radius(u, side)[:, None], side)

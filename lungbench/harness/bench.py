@@ -16,7 +16,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from lungbench.core.errors import UserError
+from lungbench.core.errors import ConfigError, UserError
 from lungbench.core.files import write_json
 from lungbench.harness import studies
 from lungbench.harness.report import write_report
@@ -100,6 +100,32 @@ def study_configs(names, smoke: bool, user: dict | None = None) -> dict:
     return configs
 
 
+def config_meshes(cfg, where: str = ""):
+    """``(key path, mesh reference)`` of every mesh a study config names: the values of keys
+    called ``mesh``/``meshes`` or ending in ``_mesh``/``_meshes`` (a string or a list of them;
+    "" means a default), in nested tables and lists of tables too."""
+    items = cfg.items() if isinstance(cfg, dict) else enumerate(cfg) if isinstance(cfg, list) else ()
+    for key, value in items:
+        path = f"{where}.{key}" if where else str(key)
+        if isinstance(key, str) and (key in ("mesh", "meshes") or key.endswith(("_mesh", "_meshes"))):
+            for ref in [value] if isinstance(value, str) else value if isinstance(value, list) else ():
+                if isinstance(ref, str) and ref:
+                    yield path, ref
+        elif isinstance(value, (dict, list)):
+            yield from config_meshes(value, path)
+
+
+def check_config_meshes(study: str, cfg: dict) -> None:
+    """Refuse the study's config if a mesh it names cannot load (its form alone: no mesh is built)."""
+    from lungbench.geometry.loading import check_reference
+
+    for path, ref in config_meshes(cfg):
+        try:
+            check_reference(ref)
+        except UserError as exc:
+            raise ConfigError(f"configs/{study}.toml: {path}: {exc}") from None
+
+
 def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool = False, user_config: dict | None = None,
               reuse_failed: bool = False, dask: str | None = None, parallel_timing: bool = False) -> BenchResult:
     names = studies.names() if not only else tuple(n.strip() for n in only.split(",") if n.strip())
@@ -110,6 +136,8 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
             raise UserError(f"none of {', '.join(names)} has a GPU part; GPU experiments: {', '.join(gpu_experiments())}")
         require_cuda()
     configs = study_configs(modules, smoke, user_config)
+    for name in modules:  # a study's mesh that cannot load is refused now, not after other studies ran
+        check_config_meshes(name, configs[name])
     parent = out
     if gpu:
         out = out / "gpu"
