@@ -1,10 +1,12 @@
 """Self-intersection of a triangle surface: a uniform-grid broad phase, then an edge-pierces-
 triangle test on the candidate pairs.
 
-Two triangles are reported when an edge of one crosses the other's interior (strictly: a touch at
-a shared vertex or edge, which every neighbouring pair has, is not a crossing). That finds every
-crossing of non-coplanar triangles, neighbours sharing one vertex included; coplanar overlaps are
-not reported. Surfaces above :data:`MAX_FACES` faces are not checked (the loader says so).
+Two triangles are reported when an edge of one crosses the other. For triangles that share a
+vertex the crossing must be through the interior (the touch at the shared vertex, which every
+neighbouring pair has, is not a crossing); for triangles that share none, a crossing through the
+other's edge or corner counts too, since such triangles of a valid surface never meet (two
+copies of a symmetric mesh, overlapping, cross only through each other's edges). That finds
+every crossing of non-coplanar triangles; coplanar overlaps are not reported. Surfaces above :data:`MAX_FACES` faces are not checked (the loader says so).
 """
 from __future__ import annotations
 
@@ -72,8 +74,9 @@ def candidate_pairs(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.stack([a[keep], b[keep]], axis=1)
 
 
-def _edges_pierce(P0, P1, A, B, C) -> np.ndarray:
-    """Whether segment ``P0→P1`` crosses the interior of triangle ``ABC`` (Möller–Trumbore)."""
+def _edges_pierce(P0, P1, A, B, C, closed=False) -> np.ndarray:
+    """Whether segment ``P0→P1`` crosses triangle ``ABC`` (Möller–Trumbore) through its interior,
+    or, where ``closed`` (one flag a pair, or one for all), through its edges and corners too."""
     e1, e2, d = B - A, C - A, P1 - P0
     p = np.cross(d, e2)
     det = np.einsum("ij,ij->i", e1, p)
@@ -85,7 +88,8 @@ def _edges_pierce(P0, P1, A, B, C) -> np.ndarray:
     q = np.cross(s, e1)
     v = np.einsum("ij,ij->i", d, q) * inv
     t = np.einsum("ij,ij->i", e2, q) * inv
-    return ok & (u > _TOL) & (v > _TOL) & (u + v < 1 - _TOL) & (t > _TOL) & (t < 1 - _TOL)
+    edge = np.where(closed, -_TOL, _TOL)  # how far inside the triangle's edges a crossing must be
+    return ok & (u > edge) & (v > edge) & (u + v < 1 - edge) & (t > _TOL) & (t < 1 - _TOL)
 
 
 def _straddle(V, F, a, b) -> np.ndarray:
@@ -116,13 +120,14 @@ def self_intersections(V: np.ndarray, F: np.ndarray, limit: int | None = None) -
         a, b = chunk.T
         Ta, Tb = V[F[a]], V[F[b]]
         Fa, Fb = F[a], F[b]
+        disjoint = ~np.any(Fa[:, :, None] == Fb[:, None, :], axis=(1, 2))
         hit = np.zeros(len(a), dtype=bool)
         for X, Y, FX, FY in ((Ta, Tb, Fa, Fb), (Tb, Ta, Fb, Fa)):
             for k in range(3):
                 # an edge through a corner of the other triangle meets it only there (or is coplanar)
                 ends = FX[:, [k, (k + 1) % 3]]
                 free = ~np.any(ends[:, :, None] == FY[:, None, :], axis=(1, 2))
-                hit |= free & _edges_pierce(X[:, k], X[:, (k + 1) % 3], Y[:, 0], Y[:, 1], Y[:, 2])
+                hit |= free & _edges_pierce(X[:, k], X[:, (k + 1) % 3], Y[:, 0], Y[:, 1], Y[:, 2], disjoint)
         found.append(chunk[hit])
         total += int(hit.sum())
         if limit is not None and total >= limit:
