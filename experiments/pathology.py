@@ -92,7 +92,7 @@ def report(folder: Path, figures: Path) -> str:
         "",
         "Columns as in `accuracy` (`*_rigid`: rigid motion removed from each field, the headline); every method "
         "is compared with FEM in the same scenario (the stiffness field of the pathology applied to each method "
-        "its own way, SPEC §3).",
+        "its own way, as the README's method table says).",
         "",
         *regional_disease(summary),
     ]

@@ -5,7 +5,7 @@ Young's modulus per tetrahedron from the scenario's compliance at its nodes,
 ``E = young_kpa · mean(S) / S`` (compliant tissue is soft; parenchyma is of the order of kPa),
 Poisson ratio ``poisson``. Two loadings (``loading``):
 
-* ``cavity`` — the primary reference (SPEC §10): the lung follows its thoracic cavity
+* ``cavity`` — the primary reference: the lung follows its thoracic cavity
   (:mod:`lungbench.numerics.cavity`: the diaphragm descends with a dome profile, the rib cage
   expands anteriorly and laterally, more at the lower ribs, the mediastinum stays) and slides
   along it without friction: ``u·n = u_cavity·n`` on the pleural surface, tangential motion free,

@@ -1,4 +1,4 @@
-"""Mesh in, breathing lung out: exports read back, two lungs, every SPEC §9 refusal, plugins,
+"""Mesh in, breathing lung out: exports read back, two lungs, every refusal of bad input, plugins,
 interrupt and resume, and fuzzed meshes and configs."""
 import os
 from pathlib import Path

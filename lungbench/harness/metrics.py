@@ -2,7 +2,7 @@
 
 A method never computes its own metrics. ``volume_error`` is the volume miss relative to the
 schedule's largest volume change (``|V - V_target| / max_t |V_target(t) - V_rest|``): the
-per-frame ``|V_target - V_rest|`` of the SPEC is zero at every end-expiration frame, so we
+per-frame ``|V_target - V_rest|`` (the specification's first scale) is zero at every end-expiration frame, so we
 use the schedule's excursion (the tidal volume) as the scale; ``volume_error_rest`` is the
 miss relative to the rest volume.
 

@@ -36,7 +36,7 @@ fitted to any output of lungbench):
   2011;1:1273–1300 — review: the dome descends, the rib cage expands, the lower rib cage through
   the diaphragm's insertional and appositional actions.
 
-Target ranges the reference is checked against (SPEC §10): hemidiaphragm excursion in quiet
+Target ranges the reference is checked against (published human data, `lungbench/physiology/human_ranges.py`): hemidiaphragm excursion in quiet
 breathing 1.8 ± 0.3 cm (men) and 1.6 ± 0.3 cm (women), lower limit about 1 cm (Boussuges A,
 Gole Y, Blanc P. Diaphragmatic motion studied by M-mode ultrasonography. *Chest*
 2009;135:391–400); lower-lobe points about 12 mm and upper-lobe points about 2 mm
