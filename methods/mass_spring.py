@@ -96,7 +96,8 @@ MAX_RETRIES = 3  # a frame that blows up all the same is taken again at half the
 @register
 class MassSpringMethod(Method):
     name = "mass_spring"
-    description = "damped mass-spring surface inflated by controlled gas pressure (explicit or implicit)"
+    description = ("damped mass-spring network (a tet lattice by default, or the surface) inflated by controlled "
+                   "gas pressure (explicit or implicit)")
     stateful = True
     parameters = {
         "integrator": ["explicit", "implicit"],

@@ -160,7 +160,7 @@ class Southwell(Method):
         warnings = [dirs.fold_warning(p["direction"], mesh, device), valence_warning(p, mesh)]
         self.warning = "; ".join(w for w in warnings if w)
         if self.warning:
-            key = (mesh.content_hash, p["direction"], p["weights"], p["transfer"])
+            key = (mesh.content_hash, self.warning)  # the same words about the same mesh: logged once
             if key not in _WARNED:
                 _WARNED.add(key)
                 log.warning("southwell on %s: %s", mesh.name, self.warning)

@@ -84,6 +84,8 @@ def test_an_unstable_run_keeps_the_old_output_and_documents_itself(tmp_path, cap
     assert m.status.iloc[-1] == "unstable" and "volume runaway" in m.reason.iloc[-1]  # the failing frame
     assert (m.status.iloc[:-1] == "ok").all() and list(m.frame) == list(range(len(m)))
     assert run["n_frames_written"] == len(m) < run["n_frames_planned"]
+    raw = pd.read_csv(failed / "metrics.csv", dtype=str)  # counts stay integers beside the failing frame's gaps
+    assert raw.flipped_triangles.iloc[:-1].str.fullmatch(r"\d+").all() and raw.frame.str.fullmatch(r"\d+").all()
     # into a new folder the failed attempt is the output itself
     assert main([*unstable, "--out", str(tmp_path / "new")]) == 1
     assert json.loads((tmp_path / "new" / "run.json").read_text())["status"] == "unstable"

@@ -128,6 +128,10 @@ def _lung_shares(text):
     return shares
 
 
+#: the built-in meshes, for the help of every option that takes a mesh
+BUILT_IN_MESHES = ("phantom:N, anatomical:N (each also -left:N and -pair:N) or irregular:<mesh>:<N>[:<seed>], "
+                   "e.g. irregular:anatomical:4000:1")
+
 #: exit codes of `deform` (README "Command line"): 0 ok, or degraded (every frame computed, but the
 #: surface is damaged: said on stderr and in run.json), 1 the run failed (unstable, failed, error,
 #: skipped), 2 a user error (nothing run), 130 interrupted
@@ -274,9 +278,14 @@ def _deform_into(args, staged, scenario, schedule, schedule_name, sched_params, 
     def finish(status, reason, summary, frames, exit_code):
         columns = ["frame", "time_s", "target_volume_ml", "volume_ml", "volume_error", "status", "reason"]
         rows = [{**{c: f.get(c) for c in columns}, **f} for f in frames]
+        import numpy as np
         import pandas as pd
 
         table = pd.DataFrame(rows) if rows else pd.DataFrame(columns=columns)  # a header, no rows
+        for col in table.columns:  # counts stay integers beside the failed frame's empty cells
+            given = [f[col] for f in rows if f.get(col) is not None]
+            if given and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in given):
+                table[col] = table[col].astype("Int64")
         write_table(out / "metrics.csv", table)
         timings = {k: summary.get(k) for k in ("prepare_s", "frame_median_s", "frame_p95_s") if k in summary}
         timings["wall_s"] = time.time() - started
@@ -413,7 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_methods)
 
     s = sub.add_parser("mesh-info", help="check a mesh and print its counts, volume and bounding box")
-    s.add_argument("path", help="a mesh file meshio reads, or phantom:N / phantom-left:N / phantom-pair:N")
+    s.add_argument("path", help=f"a mesh file meshio reads, or a built-in mesh: {BUILT_IN_MESHES}")
     s.add_argument("--units", default=None, choices=["mm", "cm", "m"],
                    help="units of the file's coordinates (default mm; an implausible lung volume is flagged)")
     _anatomy_flags(s)
@@ -422,9 +431,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("deform", help="deform a mesh over a schedule; write metrics.csv and frames.pvd",
                        epilog="--out gets one whole run (written beside it, then swapped in) with run.json; a run "
                               "that fails or is interrupted leaves an earlier output untouched and goes to OUT.failed/. "
-                              "Exit codes: 0 ok, 1 the run failed (see run.json), 2 a user error (nothing run), "
+                              "Exit codes: 0 ok, or degraded (every frame computed, the surface damaged: a warning "
+                              "line says how), 1 the run failed (see run.json), 2 a user error (nothing run), "
                               "130 interrupted.")
-    s.add_argument("--mesh", required=True, help="a mesh file, or phantom:N / phantom-left:N / phantom-pair:N")
+    s.add_argument("--mesh", required=True, help=f"a mesh file meshio reads, or a built-in mesh: {BUILT_IN_MESHES}")
     s.add_argument("--method", required=True, help="a method name (see `lungbench methods`)")
     s.add_argument("--param", action="append", metavar="KEY=VALUE", help="a method parameter (repeatable)")
     s.add_argument("--scenario", default="upright", help="a scenario of configs/scenarios.toml")
@@ -458,7 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("sweep", help="a grid of meshes x methods x scenarios x schedules into tidy tables")
-    s.add_argument("--mesh", action="append", required=True, help="a mesh file, a glob or phantom:N (repeatable)")
+    s.add_argument("--mesh", action="append", required=True, help=f"a mesh file, a glob or a built-in mesh ({BUILT_IN_MESHES}); repeatable")
     s.add_argument("--method", action="append", required=True, metavar="GRID",
                    help="a method with a parameter grid, e.g. 'southwell[solver=cg,jacobi;rho=0.9,0.99]' (repeatable)")
     s.add_argument("--scenario", action="append", default=None, help="a scenario (repeatable; default upright)")
