@@ -6,6 +6,7 @@ import meshio
 import numpy as np
 import pytest
 
+from _meshes import icosphere
 from lungbench.core.errors import UserError
 from lungbench.geometry.anatomical import anatomical_lung, anatomical_pair
 from lungbench.geometry.anatomy import (anatomical_coordinates, describe, hilum_vertices, hilum_vertices_like,
@@ -189,6 +190,21 @@ def test_upside_down_lung_is_reported():
     assert lung.upside_down
     assert "upside down" in notes(flipped)[0] and "--orientation" in notes(flipped)[0]
     assert any("UPSIDE DOWN" in line for line in describe(flipped))
+
+
+def test_a_mirror_symmetric_lung_is_a_tie_whatever_its_vertex_order():
+    """An ellipsoid has no medial side: the call is a stated tie, the same in any vertex order
+    (rounding alone, which follows the order, used to decide it: right from OBJ, left from STL)."""
+    V, F = icosphere()
+    ellipsoid = Mesh(V * [50.0, 40.0, 100.0] + [80.0, 0.0, 0.0], F, name="ellipsoid")
+    order = np.random.default_rng(0).permutation(len(V))
+    inverse = np.argsort(order)
+    shuffled = Mesh(ellipsoid.vertices[order], inverse[ellipsoid.faces], name="shuffled")
+    for mesh in (ellipsoid, shuffled):
+        (lung,) = lung_anatomy(mesh)
+        assert lung.side == "right" and "no side can be told" in lung.side_found_by and "--side" in lung.side_found_by
+    (lung,) = lung_anatomy(anatomical_lung(1000, "left"))  # a real asymmetry is no tie
+    assert lung.side == "left" and "no side" not in lung.side_found_by
 
 
 def test_hilum_carried_onto_a_coarser_mesh():

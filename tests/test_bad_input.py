@@ -12,6 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from _meshes import icosphere
 from lungbench.cli.main import main
 from lungbench.core.errors import MeshError, UserError
 from lungbench.geometry.intersections import self_intersections
@@ -288,35 +289,10 @@ def test_self_intersection_known_answers():
     assert len(self_intersections(m.vertices, m.faces)) == 0
 
 
-def _icosphere(subdivisions=3):
-    """A closed unit icosphere (mirror-symmetric in x, y and z): its vertices and faces."""
-    t = (1 + 5 ** 0.5) / 2
-    V = [np.array(v, float) / np.linalg.norm(v) for v in
-         [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t],
-          [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]]
-    F = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6],
-         [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10],
-         [8, 6, 7], [9, 8, 1]]
-    for _ in range(subdivisions):
-        middle, finer = {}, []
-
-        def mid(a, b):
-            if (min(a, b), max(a, b)) not in middle:
-                V.append((V[a] + V[b]) / np.linalg.norm(V[a] + V[b]))
-                middle[min(a, b), max(a, b)] = len(V) - 1
-            return middle[min(a, b), max(a, b)]
-
-        for a, b, c in F:
-            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
-            finer += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
-        F = finer
-    return np.array(V), np.array(F)
-
-
 def test_crossings_through_edges_and_corners_are_found():
     """Two copies of a mirror-symmetric mesh, overlapping along an axis of symmetry: the crossing
     curve runs through edges and corners of both (a strict interior test finds none of it)."""
-    V, F = _icosphere()
+    V, F = icosphere()
     V = V * [50.0, 40.0, 100.0]
     assert len(self_intersections(V, F)) == 0 and signed_volume(V, F) > 0
     for shift in (30.0, 50.0):

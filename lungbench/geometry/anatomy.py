@@ -33,6 +33,8 @@ HILUM_BAND = (0.4, 0.6)
 UPSIDE_DOWN_RATIO = 1.25
 #: the flatter side's score must exceed the other's this many times for a confident call
 SIDE_MARGIN = 1.15
+#: scores this close (relative) are a tie: only rounding, which follows the vertex order, tells them apart
+TIE = 1e-9
 _ANTERIOR = np.array([0.0, 1.0, 0.0])
 _SUPERIOR = np.array([0.0, 0.0, 1.0])
 _RIGHT = np.array([1.0, 0.0, 0.0])  # RAS: +x is the patient's right
@@ -215,6 +217,9 @@ def _side_from_shape(mesh, idx) -> tuple[str, str]:
         half = band & (sign * (V[:, 0] - cx) > 0)
         score[sign] = float(np.average(np.clip(sign * nx[half], 0.0, None) ** 4, weights=area[half])) \
             if half.any() and area[half].sum() > 0 else 0.0
+    if abs(score[1.0] - score[-1.0]) <= TIE * max(score.values()):  # a mirror-symmetric shape: no side
+        return "right", (f"shape: its two sides are equally flat at mid-height (normal alignment {score[1.0]:.2f}), "
+                         "so no side can be told; taken as right, pass --side")
     medial_plus = score[1.0] > score[-1.0]
     side = "left" if medial_plus else "right"  # a left lung's medial side faces +x (the patient's right)
     flat, round_ = (score[1.0], score[-1.0]) if medial_plus else (score[-1.0], score[1.0])
