@@ -84,7 +84,7 @@ def test_an_unstable_run_keeps_the_old_output_and_documents_itself(tmp_path, cap
     m = pd.read_csv(failed / "metrics.csv")
     assert m.status.iloc[-1] == "unstable" and "volume runaway" in m.reason.iloc[-1]  # the failing frame
     assert (m.status.iloc[:-1] == "ok").all() and list(m.frame) == list(range(len(m)))
-    assert run["n_frames_written"] == len(m) < run["n_frames_planned"]
+    assert run["n_frames_written"] == len(m) == run["n_frames_done"] + 1 < run["n_frames_planned"]
     raw = pd.read_csv(failed / "metrics.csv", dtype=str)  # counts stay integers beside the failing frame's gaps
     assert raw.flipped_triangles.iloc[:-1].str.fullmatch(r"\d+").all() and raw.frame.str.fullmatch(r"\d+").all()
     # into a new folder the failed attempt is the output itself
@@ -99,7 +99,8 @@ def test_an_ok_run_writes_run_json_beside_metrics(tmp_path):
     assert main([*RUN, "--out", str(out)]) == 0
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "ok" and run["reason"] == "" and run["exit_code"] == 0
-    assert run["n_frames_written"] == run["n_frames_planned"] == len(pd.read_csv(out / "metrics.csv")) == 21
+    assert run["n_frames_written"] == run["n_frames_done"] == run["n_frames_planned"] == 21
+    assert len(pd.read_csv(out / "metrics.csv")) == 21
     assert run["schedule"] == {"name": "sine", "fps": 5} and run["params"] == {"solver": "cg"}
     assert run["vertex_map"] is None and run["tidal_ml_per_lung"] == 250.0
 

@@ -90,7 +90,8 @@ def test_interrupt_keeps_the_old_output_and_says_so(previous, sig):
     run = json.loads((failed / "run.json").read_text())
     assert run["status"] == "interrupted" and run["exit_code"] == 130
     m = pd.read_csv(failed / "metrics.csv")
-    assert len(m) == run["n_frames_written"] < run["n_frames_planned"]
+    assert len(m) == run["n_frames_written"] == run["n_frames_done"] + 1 < run["n_frames_planned"]
+    assert f"after {run['n_frames_done']} of {run['n_frames_planned']} frames" in run["reason"]
     assert m.status.iloc[-1] == "interrupted" and (m.status.iloc[:-1] == "ok").all()  # the frames done, then where it stopped
 
 

@@ -275,7 +275,9 @@ def _deform_into(args, staged, scenario, schedule, schedule_name, sched_params, 
         bar.update(1)
         bar.set_postfix_str(row.get("status", ""))
 
-    def finish(status, reason, summary, frames, exit_code):
+    def finish(status, reason, summary, frames, exit_code, done):
+        """Write metrics.csv (a row a frame, then the frame a run failed or stopped in) and run.json
+        (``n_frames_done``: the frames computed; ``n_frames_written``: the rows of metrics.csv)."""
         columns = ["frame", "time_s", "target_volume_ml", "volume_ml", "volume_error", "status", "reason"]
         rows = [{**{c: f.get(c) for c in columns}, **f} for f in frames]
         import numpy as np
@@ -293,7 +295,7 @@ def _deform_into(args, staged, scenario, schedule, schedule_name, sched_params, 
             **info, "status": status, "reason": reason, "exit_code": exit_code,
             "label": summary.get("label"), "short_label": summary.get("short_label"),
             "method_params": {k[6:]: v for k, v in summary.items() if k.startswith("param_")},
-            "n_frames_written": len(frames), "timings": timings,
+            "n_frames_done": done, "n_frames_written": len(frames), "timings": timings,
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         })
 
@@ -314,7 +316,7 @@ def _deform_into(args, staged, scenario, schedule, schedule_name, sched_params, 
             k = len(rows)
             rows.append({"frame": k, "time_s": float(times[k]), "target_volume_ml": float(targets[k]) / ML,
                          "status": "interrupted", "reason": reason})
-        finish("interrupted", reason, {}, rows, EXIT_INTERRUPTED)
+        finish("interrupted", reason, {}, rows, EXIT_INTERRUPTED, len(frames_done))
         where = staged.set_aside()
         kept = f"{args.out} is unchanged; " if where != staged.target else ""
         print(f"lungbench: interrupted; {kept}the partial run and its run.json are in {where}/ "
@@ -322,6 +324,7 @@ def _deform_into(args, staged, scenario, schedule, schedule_name, sched_params, 
         return EXIT_INTERRUPTED
     bar.close()
     frames = list(record["frames"])
+    done = len(frames)
     s = record["summary"]
     status, reason = s["status"], s.get("reason", "")
     if status not in ("ok", "skipped") and "prepare_s" in s and (not frames or frames[-1].get("status") == "ok") \
@@ -330,7 +333,7 @@ def _deform_into(args, staged, scenario, schedule, schedule_name, sched_params, 
         frames.append({"frame": k, "time_s": float(times[k]), "target_volume_ml": float(targets[k]) / ML,
                        "status": status, "reason": reason})
     code = 0 if status in ("ok", "degraded") else EXIT_RUN_FAILED
-    finish(status, reason, s, frames, code)
+    finish(status, reason, s, frames, code, done)
     if code == 0:
         where = staged.commit()
     else:
