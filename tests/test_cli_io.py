@@ -151,14 +151,15 @@ def _readme_plugin() -> str:
     return "\n".join(lines) + "\n"
 
 
-def _install_plugin(site: Path, module: str, source: str) -> dict:
-    """A plugin package ``module`` (an entry point ``balloon``) in a site folder; the CLI's env."""
+def _install_plugin(site: Path, module: str, source: str, extra: str = "") -> dict:
+    """A plugin package ``module`` (an entry point ``balloon``, and the ``extra`` entry-point
+    groups) in a site folder; the CLI's env."""
     (site / module).mkdir(parents=True)
     (site / module / "__init__.py").write_text(source)
     dist = site / f"{module}-1.0.dist-info"
     dist.mkdir()
     (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {module.replace('_', '-')}\nVersion: 1.0\n")
-    (dist / "entry_points.txt").write_text(f"[lungbench.methods]\nballoon = {module}:Balloon\n")
+    (dist / "entry_points.txt").write_text(f"[lungbench.methods]\nballoon = {module}:Balloon\n{extra}")
     return {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])}
 
 
@@ -193,6 +194,25 @@ def test_a_broken_plugin_leaves_the_built_in_methods_working(tmp_path):
     assert p.stderr.strip().splitlines() == ["lungbench: error: could not load plugin method 'balloon' "
                                              "(broken_plugin:Balloon): No module named 'lungbench.no_such_module'"]
     assert not (tmp_path / "no").exists()
+
+
+def test_a_broken_exporter_or_experiment_plugin_is_refused_with_its_reason(tmp_path):
+    """Asked for by name (an export format, a study to run or configure), a plugin that failed to
+    load gives its load error, not "unknown"; a bench warns about it first."""
+    extra = "[lungbench.exporters]\nmyfmt = broken_plugin:make\n[lungbench.experiments]\nmystudy = broken_plugin\n"
+    env = _install_plugin(tmp_path / "site", "broken_plugin", "import lungbench.no_such_module\n", extra)
+    why = "(broken_plugin{}): No module named 'lungbench.no_such_module'"
+    p = _cli(env, "deform", "--mesh", "phantom:255", "--method", "southwell", "--export", "myfmt",
+             "--out", str(tmp_path / "a"))
+    assert p.returncode == 2 and p.stderr.strip().splitlines() == [
+        "lungbench: error: could not load plugin export format 'myfmt' " + why.format(":make")], p.stderr
+    for args in (["--only", "mystudy"], ["--set", "mystudy.x=1"]):
+        p = _cli(env, "bench", "--smoke", *args, "--out", str(tmp_path / "b"))
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+        assert lines[-1] == "lungbench: error: could not load plugin experiment 'mystudy' " + why.format(""), lines
+        assert "lungbench: warning: could not load plugin experiment 'mystudy' " + why.format("") in lines
+    assert not (tmp_path / "b").exists()
 
 
 def test_interrupted_bench_resumes_to_the_same_rows(tmp_path):

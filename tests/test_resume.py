@@ -73,11 +73,11 @@ def test_a_config_mesh_that_cannot_load_is_refused_before_any_study_runs(tmp_pat
     out = tmp_path / "o"
     out.mkdir()
     (out / "metadata.json").write_text("{}")
-    for setting, words in [('stiffness.mesh="nope.stl"', "stiffness.toml: mesh: nope.stl: no such file"),
+    for setting, words in [('stiffness.mesh="nope.stl"', "config stiffness.mesh: nope.stl: no such file"),
                            ('accuracy.meshes=["anatomical:255", "phantom:10"]',
-                            "accuracy.toml: meshes: phantom size 10 is out of range"),
+                            "config accuracy.meshes: phantom size 10 is out of range"),
                            ('meshes.direction_meshes=["irregular:anatomical:1000:x"]',
-                            "meshes.toml: direction_meshes: bad irregular mesh reference")]:
+                            "config meshes.direction_meshes: bad irregular mesh reference")]:
         p = subprocess.run([sys.executable, "-m", "lungbench", "bench", "--smoke", "--set", setting, "--out", str(out)],
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 2 and words in p.stderr, p.stderr

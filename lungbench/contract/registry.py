@@ -34,12 +34,6 @@ def available() -> dict[str, type[Method]]:
     return METHODS.available()
 
 
-def broken() -> dict[str, str]:
-    """Plugins that could not be loaded, by entry-point name: why (asking for one raises that)."""
-    METHODS.discover()
-    return dict(METHODS.broken)
-
-
 def get(name: str) -> type[Method]:
     """The method class called ``name``; an unknown name lists the valid ones."""
     return METHODS.get(name)

@@ -87,6 +87,7 @@ def study_configs(names, smoke: bool, user: dict | None = None) -> dict:
     from lungbench.core.config import validated
 
     user = user or {}
+    studies.STUDIES.refuse_broken(sorted(user))
     unknown = set(user) - set(studies.names())
     if unknown:
         raise UserError(f"config: unknown experiment(s) {', '.join(sorted(unknown))}; "
@@ -123,7 +124,7 @@ def check_config_meshes(study: str, cfg: dict) -> None:
         try:
             check_reference(ref)
         except UserError as exc:
-            raise ConfigError(f"configs/{study}.toml: {path}: {exc}") from None
+            raise ConfigError(f"config {study}.{path}: {exc}") from None  # from the TOML, --config or --set
 
 
 def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool = False, user_config: dict | None = None,

@@ -241,6 +241,7 @@ def check_formats(formats: str) -> list[str]:
     """The registered formats of a comma-separated list (a UserError names the unknown ones)."""
     chosen = [f.strip().lower() for f in formats.split(",") if f.strip()]
     valid = EXPORTERS.available()
+    EXPORTERS.refuse_broken(chosen)
     unknown = [f for f in chosen if f not in valid]
     if unknown or not chosen:
         raise UserError(f"unknown export format(s) {', '.join(unknown) or '(none)'}; valid: {', '.join(valid)}")
