@@ -41,17 +41,16 @@ def cmd_methods(args) -> int:
         if args.verbose_params:
             for key, values in cls.parameters.items():
                 print(f"{'':<14}   {key} = {values[0]!r}  (grid: {', '.join(map(str, values))})")
-    warn_broken_plugins()
+    warn_broken_plugins(registry.METHODS)
     return 0
 
 
-def warn_broken_plugins() -> None:
-    """A warning line for each plugin (method, exporter, experiment) that failed to load: it is
-    left out of every listing and refused, with that reason, when asked for; the rest still work."""
-    from lungbench.core.registry import broken_plugins
-
-    for why in broken_plugins():
-        print(f"lungbench: warning: {why}", file=sys.stderr)
+def warn_broken_plugins(*registries) -> None:
+    """A warning line for each plugin of ``registries`` that failed to load: it is left out of
+    every listing and refused, with that reason, when asked for; the rest still work."""
+    for r in registries:
+        for why in r.broken_plugins():
+            print(f"lungbench: warning: {why}", file=sys.stderr)
 
 
 def _anatomy_flags(s) -> None:
@@ -380,11 +379,12 @@ def cmd_cache(args) -> int:
 
 def cmd_bench(args) -> int:
     """A whole bench leaves out a plugin study or method that failed to load: it says so first."""
-    from lungbench.contract import registry  # noqa: F401 - its plugins are warned about too
-    from lungbench.harness import export  # noqa: F401
+    from lungbench.contract.registry import METHODS
     from lungbench.harness.bench import bench_command
+    from lungbench.harness.export import EXPORTERS
+    from lungbench.harness.studies import STUDIES
 
-    warn_broken_plugins()
+    warn_broken_plugins(STUDIES, METHODS, EXPORTERS)
     return bench_command(args)
 
 

@@ -16,9 +16,6 @@ from lungbench.core.errors import UserError, unknown_name
 
 T = TypeVar("T")
 
-#: every registry made, so the plugins that failed to load can be listed together
-_REGISTRIES: list["Registry"] = []
-
 
 class Registry(Generic[T]):
     """Named entries of one ``kind`` (for messages), found in ``package`` (imported lazily) and
@@ -33,7 +30,6 @@ class Registry(Generic[T]):
         self._entries: dict[str, T] = {}
         self.broken: dict[str, str] = {}  # plugin name -> why it could not be loaded
         self._discovered = False
-        _REGISTRIES.append(self)
 
     def register(self, name: str, entry: T) -> T:
         if not name:
@@ -68,6 +64,11 @@ class Registry(Generic[T]):
         self.discover()
         return dict(sorted(self._entries.items()))
 
+    def broken_plugins(self) -> list[str]:
+        """Why each plugin of this registry that failed to load did, one line each."""
+        self.discover()
+        return list(self.broken.values())
+
     def refuse_broken(self, names) -> None:
         """Raise the load error of the first of ``names`` that is a plugin that failed to load
         (so a check of names against :meth:`available` says why, not just "unknown")."""
@@ -82,12 +83,3 @@ class Registry(Generic[T]):
         if name not in entries:
             raise unknown_name(self.kind, name, entries)
         return entries[name]
-
-
-def broken_plugins() -> list[str]:
-    """Why each plugin that failed to load (methods, exporters, experiments) did, one line each."""
-    out = []
-    for registry in _REGISTRIES:
-        registry.discover()
-        out += list(registry.broken.values())
-    return out

@@ -38,6 +38,8 @@ from lungbench.geometry.orientation import INTERNAL, is_mirror, orientation_matr
 
 PHANTOM = re.compile(r"^phantom(-left|-right|-pair)?(?::(\d+))?$")
 ANATOMICAL = re.compile(r"^anatomical(-left|-right|-pair)?(?::(\d+))?$")
+#: the vertex count of a built-in mesh named without one (phantom, anatomical-pair, ...)
+PHANTOM_DEFAULT_N, ANATOMICAL_DEFAULT_N = 255, 2000
 #: vertices closer than this fraction of the bounding-box diagonal are merged
 MERGE_TOLERANCE = 1e-9
 BYTES_PER_VERTEX = 2000  # rough peak memory of a run, for the too-big check
@@ -86,7 +88,7 @@ def _load_reference(ref: str, units: str = "mm") -> Mesh:
     ref = str(ref)
     match = PHANTOM.match(ref)
     if match:
-        n = int(match.group(2) or 255)
+        n = int(match.group(2) or PHANTOM_DEFAULT_N)
         check_memory(2 * n if match.group(1) == "-pair" else n)
         if match.group(1) == "-pair":  # both lungs in one mesh, N vertices each
             right, left = lung_phantom(n, "right"), lung_phantom(n, "left")
@@ -96,7 +98,7 @@ def _load_reference(ref: str, units: str = "mm") -> Mesh:
         return lung_phantom(n, side)
     match = ANATOMICAL.match(ref)
     if match:  # the anatomical phantom (lungbench.geometry.anatomical); -pair: N vertices a lung
-        n = int(match.group(2) or 2000)
+        n = int(match.group(2) or ANATOMICAL_DEFAULT_N)
         check_memory(2 * n if match.group(1) == "-pair" else n)
         if match.group(1) == "-pair":
             return anatomical_pair(n)
@@ -124,7 +126,7 @@ def check_reference(ref: str) -> None:
     ``phantom:N``, a size out of range, a missing file), without building or reading the mesh:
     the bench checks its configs' meshes this way before any work."""
     ref = str(ref)
-    for pattern, kind, default in ((PHANTOM, phantom, 255), (ANATOMICAL, anatomical, 2000)):
+    for pattern, kind, default in ((PHANTOM, phantom, PHANTOM_DEFAULT_N), (ANATOMICAL, anatomical, ANATOMICAL_DEFAULT_N)):
         match = pattern.match(ref)
         if match:
             kind.check_size(match.group(2) or default)
