@@ -77,7 +77,10 @@ def test_a_config_mesh_that_cannot_load_is_refused_before_any_study_runs(tmp_pat
                            ('accuracy.meshes=["anatomical:255", "phantom:10"]',
                             "config accuracy.meshes: phantom size 10 is out of range"),
                            ('meshes.direction_meshes=["irregular:anatomical:1000:x"]',
-                            "config meshes.direction_meshes: bad irregular mesh reference")]:
+                            "config meshes.direction_meshes: bad irregular mesh reference"),
+                           ("convergence.resolution_sizes=[255, 10]",
+                            "config convergence.resolution_sizes: phantom size 10 is out of range"),
+                           ('scaling.sizes=[255, "4k"]', "sizes must be a list of ints, got str '4k'")]:
         p = subprocess.run([sys.executable, "-m", "lungbench", "bench", "--smoke", "--set", setting, "--out", str(out)],
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 2 and words in p.stderr, p.stderr

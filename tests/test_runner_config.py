@@ -51,6 +51,18 @@ def test_config_unknown_keys_listed():
     assert validated({"smoke": {"sizes": [1]}}, defaults, "x.toml", smoke=True)["sizes"] == [1]
 
 
+def test_config_list_items_have_the_defaults_type():
+    defaults = {"sizes": [1, 2], "rhos": [0.9, 0.99], "meshes": ["phantom:255"], "runs": [{"method": "fem"}]}
+    with pytest.raises(ConfigError, match="sizes must be a list of ints, got str '4k'"):
+        validated({"sizes": [255, "4k"]}, defaults, "x.toml")
+    with pytest.raises(ConfigError, match="sizes must be a list of ints, got float 2.5"):
+        validated({"sizes": [2.5]}, defaults, "x.toml")
+    with pytest.raises(ConfigError, match="meshes must be a list of strs, got int 3"):
+        validated({"meshes": [3]}, defaults, "x.toml")
+    assert validated({"rhos": [1, 0.5]}, defaults, "x.toml")["rhos"] == [1, 0.5]  # ints stand for floats
+    assert validated({"runs": [{"method": "arap"}]}, defaults, "x.toml")["runs"] == [{"method": "arap"}]
+
+
 def test_shipped_configs_validate():
     from lungbench.harness.studies import load_config, names
 

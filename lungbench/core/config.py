@@ -60,8 +60,23 @@ def validated(table: dict, defaults: dict, where: str, smoke: bool = False) -> d
                 raise ConfigError(
                     f"{where}: {key} must be {type(default).__name__}, got {type(value).__name__} {value!r}"
                 )
+            _check_items(value, default, f"{where}: {key}")
             merged[key] = value
     return merged
+
+
+def _check_items(value, default, where: str) -> None:
+    """A list whose default holds items of one plain type (ints, floats, strings) must hold that
+    type too (ints are accepted for floats): ``sizes = [255, "4k"]`` is refused on load."""
+    if not (isinstance(value, list) and isinstance(default, list) and default):
+        return
+    kinds = {type(item) for item in default}
+    if len(kinds) != 1 or (kind := kinds.pop()) not in (int, float, str):
+        return
+    for item in value:
+        ok = isinstance(item, kind) and not isinstance(item, bool) or (kind is float and type(item) is int)
+        if not ok:
+            raise ConfigError(f"{where} must be a list of {kind.__name__}s, got {type(item).__name__} {item!r} in {value!r}")
 
 
 def parse_value(text: str):

@@ -104,7 +104,9 @@ def study_configs(names, smoke: bool, user: dict | None = None) -> dict:
 def config_meshes(cfg, where: str = ""):
     """``(key path, mesh reference)`` of every mesh a study config names: the values of keys
     called ``mesh``/``meshes`` or ending in ``_mesh``/``_meshes`` (a string or a list of them;
-    "" means a default), in nested tables and lists of tables too."""
+    "" means a default), in nested tables and lists of tables too; and ``phantom:<n>`` for each
+    vertex count of a list called ``sizes`` or ending in ``_sizes`` (the studies' size ladders
+    are phantom sizes)."""
     items = cfg.items() if isinstance(cfg, dict) else enumerate(cfg) if isinstance(cfg, list) else ()
     for key, value in items:
         path = f"{where}.{key}" if where else str(key)
@@ -112,6 +114,9 @@ def config_meshes(cfg, where: str = ""):
             for ref in [value] if isinstance(value, str) else value if isinstance(value, list) else ():
                 if isinstance(ref, str) and ref:
                     yield path, ref
+        elif isinstance(key, str) and (key == "sizes" or key.endswith("_sizes")) and isinstance(value, list):
+            for n in value:
+                yield path, f"phantom:{n}"
         elif isinstance(value, (dict, list)):
             yield from config_meshes(value, path)
 
