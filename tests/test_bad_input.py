@@ -319,6 +319,31 @@ def test_self_intersecting_surfaces_are_refused(tmp_path, capsys):
     _one_line_exit_2(capsys, ["mesh-info", path], "intersects itself")
 
 
+def test_mesh_info_on_a_refused_file_lists_every_check(tmp_path, capsys):
+    """mesh-info on a file load_mesh refuses: the one-line reason on stderr, and on stdout every
+    check with what it found, so one pass shows everything to mend. Known answers: dropping k
+    faces of a closed triangle mesh that share no edge leaves 3k boundary edges; two copies of the
+    phantom overlapping are closed and manifold but cross each other."""
+    a = lung_phantom(400)
+    spread = []  # faces sharing no vertex with an earlier pick
+    for f, face in enumerate(a.faces):
+        if not set(face.tolist()) & {v for g in spread for v in a.faces[g].tolist()}:
+            spread.append(f)
+        if len(spread) == 4:
+            break
+    holes = np.delete(a.faces, spread, axis=0)
+    _one_line_exit_2(capsys, ["mesh-info", _write(tmp_path / "holes.obj", a.vertices, holes)], "the surface is open")
+    main(["mesh-info", str(tmp_path / "holes.obj")])
+    out = capsys.readouterr().out
+    assert "FAIL closed:" in out and "12 boundary edges" in out, out
+    assert "ok   manifold edges:" in out and "ok   orientable:" in out
+    overlap = (np.vstack([a.vertices, a.vertices + [40.0, 0, 0]]), np.vstack([a.faces, a.faces + 400]))
+    main(["mesh-info", _write(tmp_path / "overlap.obj", *overlap)])
+    out = capsys.readouterr().out
+    assert "ok   closed:" in out and "FAIL no self-intersection:" in out and "2 component(s)" in out, out
+    assert main(["mesh-info", str(tmp_path / "missing.obj")]) == 2 and "every check" not in capsys.readouterr().out
+
+
 def test_memory_is_estimated_from_the_header_before_the_read(tmp_path, monkeypatch):
     import meshio as meshio_module
 

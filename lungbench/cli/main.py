@@ -6,7 +6,7 @@ import logging
 import sys
 from pathlib import Path
 
-from lungbench.core.errors import UserError
+from lungbench.core.errors import MeshError, UserError
 
 EXIT_USER_ERROR = 2
 #: commands whose finished runs are cached, so that a re-run after an interrupt resumes
@@ -75,7 +75,11 @@ def cmd_mesh_info(args) -> int:
 
     from lungbench.geometry.loading import volume_note
 
-    mesh = load_mesh(args.path, units=args.units or "mm", **_anatomy_options(args))
+    try:
+        mesh = load_mesh(args.path, units=args.units or "mm", **_anatomy_options(args))
+    except MeshError:
+        _print_survey(args.path, args.units)  # what else is wrong with a refused file, before its reason
+        raise
     lo, hi = mesh.bounding_box
     r = mesh.edge_report
     print(f"mesh:        {mesh.name}")
@@ -107,6 +111,19 @@ def cmd_mesh_info(args) -> int:
     else:
         print("vertex order: as in the file")
     return 0
+
+
+def _print_survey(path: str, units: str | None) -> None:
+    """Every check of a mesh file that failed to load, passed or not (nothing if it cannot be read)."""
+    from lungbench.geometry.loading import survey_file
+
+    try:
+        checks = survey_file(path, units or "mm")
+    except (UserError, OSError):
+        return
+    print(f"mesh:        {path} (refused; every check:)")
+    for check, passed, found in checks:
+        print(f"  {'ok  ' if passed else 'FAIL'} {check + ':':22s} {found}")
 
 
 def _lung_sides(mesh) -> list[str]:

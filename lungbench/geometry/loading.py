@@ -210,6 +210,12 @@ def estimate_vertices(path) -> int:
 
 
 def read_mesh_file(path: str, units: str | None = "mm") -> Mesh:
+    V, F = read_triangle_soup(path, units)
+    return repair(V, F, name=Path(path).name)
+
+
+def read_triangle_soup(path: str, units: str | None = "mm") -> tuple[np.ndarray, np.ndarray]:
+    """A mesh file's vertices (in mm) and triangles (polygons fanned), before any repair or check."""
     import meshio
 
     p = Path(path)
@@ -250,7 +256,7 @@ def read_mesh_file(path: str, units: str | None = "mm") -> Mesh:
                 faces.append(data[:, [0, j, j + 1]])
     if not faces:
         raise MeshError(f"{path}: holds no triangles or polygons; lungbench needs a surface mesh")
-    return repair(points * _UNITS[units], np.concatenate(faces), name=p.name)
+    return points * _UNITS[units], np.concatenate(faces)
 
 
 def repair(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> Mesh:
@@ -259,7 +265,10 @@ def repair(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> Mesh:
         return _repair(V, F, name)
 
 
-def _repair(V: np.ndarray, F: np.ndarray, name: str) -> Mesh:
+def _cleaned(V: np.ndarray, F: np.ndarray, name: str):
+    """The safe repairs: near-duplicate vertices merged, degenerate and duplicate faces dropped,
+    unused vertices removed. Returns ``(V, F, input -> mesh vertex or -1, scale)``; refuses
+    (MeshError) a soup with nothing to repair into."""
     if len(V) == 0 or len(F) == 0:
         raise MeshError(f"{name}: the mesh is empty ({len(V)} vertices, {len(F)} faces)")
     if not np.all(np.isfinite(V)):
@@ -268,7 +277,6 @@ def _repair(V: np.ndarray, F: np.ndarray, name: str) -> Mesh:
     F = np.asarray(F, dtype=np.int64)
     if F.min() < 0 or F.max() >= len(V):
         raise MeshError(f"{name}: face indices out of range 0..{len(V) - 1}")
-    n_input = len(V)
     V, F, vertex_map = _merge_close_vertices(V, F)
     F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])]
     with np.errstate(over="ignore", invalid="ignore"):  # huge coordinates: checked below
@@ -282,8 +290,12 @@ def _repair(V: np.ndarray, F: np.ndarray, name: str) -> Mesh:
     used = np.unique(F)
     remap = -np.ones(len(V), dtype=np.int64)
     remap[used] = np.arange(len(used))
-    V, F = V[used], remap[F]
-    vertex_map = remap[vertex_map]
+    return V[used], remap[F], remap[vertex_map], scale
+
+
+def _repair(V: np.ndarray, F: np.ndarray, name: str) -> Mesh:
+    n_input = len(V)
+    V, F, vertex_map, scale = _cleaned(V, F, name)
     mesh = Mesh(V, F, name=name)
     report = mesh.edge_report
     if report.boundary:
@@ -321,6 +333,42 @@ def _repair(V: np.ndarray, F: np.ndarray, name: str) -> Mesh:
     identity = len(vertex_map) == len(V) and np.array_equal(vertex_map, np.arange(len(V)))
     mesh.input_vertex_map = None if identity and n_input == len(V) else vertex_map
     return mesh
+
+
+def survey_file(path: str, units: str | None = "mm") -> list[tuple[str, bool, str]]:
+    """Every check :func:`repair` makes, on a mesh file, without stopping at the first failure:
+    ``(check, passed, what was found)`` a check, for ``mesh-info`` to list when the file is
+    refused. A file that cannot be read at all raises its MeshError."""
+    name = Path(path).name
+    V0, F0 = read_triangle_soup(path, units)
+    V, F, _, scale = _cleaned(V0, F0, name)
+    mesh = Mesh(V, F, name=name)
+    r = mesh.edge_report
+    pinched = mesh.nonmanifold_vertices if r.nonmanifold == 0 else np.zeros(0, dtype=np.int64)
+    checks = [("repairs", True, f"{len(V0)} -> {len(V)} vertices, {len(F0)} -> {len(F)} faces "
+                                "(merged, degenerate, duplicate and unused ones dropped)"),
+              ("closed", r.boundary == 0, f"{r.boundary} boundary edges" + ("; close the holes" if r.boundary else "")),
+              ("manifold edges", r.nonmanifold == 0, f"{r.nonmanifold} edges shared by 3+ faces"),
+              ("manifold vertices", len(pinched) == 0,
+               f"{len(pinched)} vertices where surfaces touch at a point" if r.nonmanifold == 0
+               else "not checked (non-manifold edges)")]
+    try:
+        F = _orient_consistently(mesh, name) if r.misoriented else F
+        checks.append(("orientable", True, f"{r.misoriented} edges traversed the same way; faces flipped to agree"
+                       if r.misoriented else "faces agree"))
+    except MeshError:
+        checks.append(("orientable", False, "no consistent orientation (non-orientable)"))
+    if r.boundary == 0 and r.nonmanifold == 0:
+        with np.errstate(over="ignore", invalid="ignore"):
+            volumes = [signed_volume(V, F[mesh.components[F[:, 0]] == c]) for c in range(mesh.n_components)]
+        flat = [c for c, v in enumerate(volumes) if not np.isfinite(v) or abs(v) < 1e-12 * scale ** 3]
+        checks.append(("encloses volume", not flat, f"components {flat} enclose none" if flat
+                       else f"{mesh.n_components} component(s), each enclosing volume"))
+    if len(F) <= SELF_INTERSECTION_MAX_FACES:
+        crossing = self_intersections(V, F, limit=1000)
+        checks.append(("no self-intersection", len(crossing) == 0,
+                       f"{len(crossing)}{'+' if len(crossing) >= 1000 else ''} crossing face pairs"))
+    return checks
 
 
 def _merge_close_vertices(V: np.ndarray, F: np.ndarray):
