@@ -6,6 +6,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 SMALL = ["--smoke", "--only", "stiffness",
          "--set", "stiffness.mesh=phantom:255", "--set", "stiffness.compliance_scales=[1.0, 1e-3]",
          "--set", "stiffness.tumour_stiffness=[1.0, 10.0]", "--set", "stiffness.mass_spring_scales=[1.0, 100.0]"]
@@ -73,6 +75,8 @@ def test_a_config_mesh_that_cannot_load_is_refused_before_any_study_runs(tmp_pat
     out = tmp_path / "o"
     out.mkdir()
     (out / "metadata.json").write_text("{}")
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a mesh")
     for setting, words in [('stiffness.mesh="nope.stl"', "config stiffness.mesh: nope.stl: no such file"),
                            ('accuracy.meshes=["anatomical:255", "phantom:10"]',
                             "config accuracy.meshes: phantom size 10 is out of range"),
@@ -80,12 +84,24 @@ def test_a_config_mesh_that_cannot_load_is_refused_before_any_study_runs(tmp_pat
                             "config meshes.direction_meshes: bad irregular mesh reference"),
                            ("convergence.resolution_sizes=[255, 10]",
                             "config convergence.resolution_sizes: phantom size 10 is out of range"),
-                           ('scaling.sizes=[255, "4k"]', "sizes must be a list of ints, got str '4k'")]:
+                           ('scaling.sizes=[255, "4k"]', "sizes must be a list of ints, got str '4k'"),
+                           (f'stiffness.mesh="{notes}"', "cannot read .txt files")]:
         p = subprocess.run([sys.executable, "-m", "lungbench", "bench", "--smoke", "--set", setting, "--out", str(out)],
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 2 and words in p.stderr, p.stderr
         assert len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr, p.stderr
         assert sorted(f.name for f in out.iterdir()) == ["metadata.json"] and (out / "metadata.json").read_text() == "{}"
+
+
+def test_a_config_mesh_too_big_for_the_memory_is_refused_before_any_study_runs(monkeypatch):
+    from lungbench.core.errors import ConfigError
+    from lungbench.geometry import loading
+    from lungbench.harness.bench import check_config_meshes
+
+    monkeypatch.setattr(loading, "available_memory", lambda: 8 * 2**30)  # a laptop's free memory
+    check_config_meshes("accuracy", {"meshes": ["phantom:1000000"]})  # about 1.9 GiB: fits
+    with pytest.raises(ConfigError, match=r"config accuracy.meshes: a mesh of 10000000 vertices: .*GiB"):
+        check_config_meshes("accuracy", {"meshes": ["phantom:1000000", "irregular:phantom:5000000"]})
 
 
 def test_only_into_a_full_bench_keeps_the_other_timings_and_says_where_they_came_from(tmp_path):

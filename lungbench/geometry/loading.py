@@ -122,14 +122,16 @@ def _refuse_bad_generated(ref: str) -> None:
 
 
 def check_reference(ref: str) -> None:
-    """Refuse a mesh reference that :func:`load_mesh` would refuse for its form alone (a bad
-    ``phantom:N``, a size out of range, a missing file), without building or reading the mesh:
-    the bench checks its configs' meshes this way before any work."""
+    """Refuse a mesh reference that :func:`load_mesh` would refuse before building or reading
+    the mesh (a bad ``phantom:N``, a size out of range or too big for the memory, a missing file
+    or one of a format meshio does not read, a file too big for the memory by its header): the
+    bench checks its configs' meshes this way before any work."""
     ref = str(ref)
     for pattern, kind, default in ((PHANTOM, phantom, PHANTOM_DEFAULT_N), (ANATOMICAL, anatomical, ANATOMICAL_DEFAULT_N)):
         match = pattern.match(ref)
         if match:
-            kind.check_size(match.group(2) or default)
+            n = kind.check_size(match.group(2) or default)
+            check_memory(2 * n if match.group(1) == "-pair" else n)
             return
     _refuse_bad_generated(ref)
     if ref.startswith("irregular:"):
@@ -139,13 +141,20 @@ def check_reference(ref: str) -> None:
         check_reference(f"{base}:{2 * n}")
         return
     _check_file(Path(ref), ref)
+    check_memory(estimate_vertices(ref), what=f"{ref}: about")
 
 
 def _check_file(p: Path, path: str) -> None:
+    import meshio
+
     if not p.exists():
         raise MeshError(f"{path}: no such file; give a mesh file or phantom:N")
     if p.is_dir():
         raise MeshError(f"{path}: is a directory; give a mesh file")
+    name = p.name.lower()
+    if not any(name.endswith(ext) for ext in meshio.extension_to_filetypes):
+        raise MeshError(f"{path}: cannot read {p.suffix or 'extension-less'} files; use a format meshio reads "
+                        "(stl, obj, ply, off, vtk, vtu, msh, ...)")
 
 
 _UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
