@@ -86,18 +86,26 @@ def surface_measures(V: np.ndarray, F: np.ndarray) -> tuple[float, np.ndarray, n
     (the per-frame metrics of a large mesh; each alone gathers them again)."""
     a, b, c = face_corners(V, F)
     volume = float(np.einsum("ij,ij->", a, cross(b, c)) / 6.0)
-    return volume, 0.5 * cross(b - a, c - a), _quality(a, b, c)
+    ab, ac = b - a, c - a
+    area_vectors = cross(ab, ac)
+    area_vectors *= 0.5
+    return volume, area_vectors, _quality_of(area_vectors, ab, ac, c - b)
 
 
 def _quality(a, b, c) -> np.ndarray:
-    area = 0.5 * np.linalg.norm(cross(b - a, c - a), axis=1)
-    edge2 = (
-        np.einsum("ij,ij->i", b - a, b - a)
-        + np.einsum("ij,ij->i", c - b, c - b)
-        + np.einsum("ij,ij->i", a - c, a - c)
-    )
+    ab, ac = b - a, c - a
+    area_vectors = cross(ab, ac)
+    area_vectors *= 0.5
+    return _quality_of(area_vectors, ab, ac, c - b)
+
+
+def _quality_of(area_vectors, ab, ac, bc) -> np.ndarray:
+    """``4√3·area / Σ edge²`` from a face's area vector and its three edge vectors."""
+    edge2 = np.einsum("ij,ij->i", ab, ab)
+    edge2 += np.einsum("ij,ij->i", ac, ac)
+    edge2 += np.einsum("ij,ij->i", bc, bc)
     with np.errstate(invalid="ignore", divide="ignore"):
-        q = 4.0 * np.sqrt(3.0) * area / edge2
+        q = 4.0 * np.sqrt(3.0) * row_norms(area_vectors) / edge2
     return np.nan_to_num(q, nan=0.0)
 
 
