@@ -119,7 +119,7 @@ def _print_survey(path: str, units: str | None) -> None:
 
     try:
         checks = survey_file(path, units or "mm")
-    except (UserError, OSError):
+    except Exception:  # noqa: BLE001 - the survey only adds to the refusal's own line, which follows
         return
     print(f"mesh:        {path} (refused; every check:)")
     for check, passed, found in checks:

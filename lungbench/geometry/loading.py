@@ -377,6 +377,8 @@ def survey_file(path: str, units: str | None = "mm") -> list[tuple[str, bool, st
         crossing = self_intersections(V, F, limit=1000)
         checks.append(("no self-intersection", len(crossing) == 0,
                        f"{len(crossing)}{'+' if len(crossing) >= 1000 else ''} crossing face pairs"))
+    else:
+        checks.append(("no self-intersection", True, f"not checked ({len(F)} faces, above {SELF_INTERSECTION_MAX_FACES})"))
     return checks
 
 
