@@ -11,6 +11,7 @@ part runs in ``make bench``; ``make bench-gpu`` runs the same ladder with the cy
 """
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 
@@ -44,13 +45,21 @@ def steps(cfg: dict, gpu: bool = False) -> int:
     return len(cfg["gpu_sizes"] if gpu else cfg["sizes"])
 
 
-def _system(n: int, rho_kind: str, cfg: dict):
+@functools.lru_cache(maxsize=1)
+def _mesh_and_strain(n: int):
+    """The phantom of ``n`` vertices and its upright initial strain (both ρ of a size share them:
+    at 3 M vertices the load, the adjacency and the fields take seconds)."""
     from lungbench.geometry.loading import load_mesh
-    from lungbench.numerics import shooting
     from lungbench.physiology import scenarios
 
     mesh = load_mesh(f"phantom:{n}")
-    strain = scenarios.get("upright").fields(mesh).initial_strain
+    return mesh, scenarios.get("upright").fields(mesh).initial_strain
+
+
+def _system(n: int, rho_kind: str, cfg: dict):
+    from lungbench.numerics import shooting
+
+    mesh, strain = _mesh_and_strain(n)
     rho = cfg["rho"] if rho_kind == "fixed" else shooting.physical_rho(mesh.mean_edge_length, cfg["diffusion_mm"])
     E = shooting.transfer_matrix(mesh.adjacency, strain, rho)
     K, t = shooting.symmetrized_system(E, strain, mesh.adjacency)
