@@ -35,13 +35,14 @@ and assembly stay on the host. ``solver_s`` in the stats is the linear solve alo
 """
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from lungbench.geometry.anatomy import hilum_vertices, hilum_vertices_like, lung_anatomy
-from lungbench.numerics.cavity import TETHER_STRENGTH, hilum_tether, thoracic_cavity
+from lungbench.numerics.cavity import TETHER_STRENGTH, dome_warning, hilum_tether, thoracic_cavity
 from lungbench.numerics.elasticity import LINEAR_SOLVERS, solve_sliding, solve_traction, tet_mesh
 from lungbench.physiology.breathing_mechanics import cavity_shares
 from lungbench.core.errors import MeshError, UserError
@@ -52,6 +53,9 @@ from lungbench.contract.method import Method
 from lungbench.physiology.scenario import point_compliance
 from lungbench.contract.registry import register
 from lungbench.numerics.volume_control import VOLUME_CONTROLS
+
+log = logging.getLogger(__name__)
+_WARNED: set = set()  # (mesh hash, warning) pairs already logged
 
 UNIT_PRESSURE = 1e-4  # MPa (1 cmH₂O ≈ 0.98e-4 MPa); the frame's s scales it
 
@@ -135,10 +139,15 @@ class Fem(Method):
         t0 = time.perf_counter()
         # on a GPU the linear solve is the device's AMG-CG (auto picks it there)
         solver = dict(linear_solver="amg" if p["device"] != "cpu" else p["linear_solver"], device=p["device"])
+        self.warning = ""
         if p["loading"] == "cavity":
             share = p["diaphragm_share"] if p["diaphragm_share"] >= 0 else None
             self.shares = cavity_shares(scenario.posture, share)
             self.cavity = thoracic_cavity(solid, lung_anatomy(mesh), self.shares)
+            self.warning = dome_warning(self.cavity)
+            if self.warning and (mesh.content_hash, self.warning) not in _WARNED:  # once per mesh and words
+                _WARNED.add((mesh.content_hash, self.warning))
+                log.warning("fem on %s: %s", mesh.name, self.warning)
             mu = float(np.mean(young)) / (2.0 * (1.0 + p["poisson"]))
             tether = hilum_tether(mesh, lung_anatomy(mesh), mu, p["tether"]) if p["tether"] > 0 else None
             self.held = None if tether is not None else fixed
@@ -166,6 +175,8 @@ class Fem(Method):
                "solver_s": sol.linear_solve_s,
                # traction: per unit pressure (1e-4 MPa); cavity: per unit s of the cavity's motion
                "volume_per_unit_load_ml": self.motion.control.rate / 1000.0}
+        if self.warning:
+            out["warning"] = self.warning
         if self.params["loading"] == "cavity":
             out.update({"sliding_residual_mm": sol.constraint_residual, "diaphragm_share": self.shares.diaphragm,
                         "rib_cage_anterior_share": self.shares.anterior, "rib_cage_lateral_share": self.shares.lateral})

@@ -237,3 +237,29 @@ def test_a_mirrored_lung_gives_the_mirrored_field(phantom):
         fields.append(solve_sliding(solid, young, NU, cavity, np.flatnonzero(hilum_vertices(mesh))).displacement)
     assert [lung.side for lung in lung_anatomy(right) + lung_anatomy(left)] == ["right", "left"]
     np.testing.assert_allclose(fields[1] * flip, fields[0], atol=1e-8 * np.abs(fields[0]).max())
+
+
+def test_a_dome_that_a_tidal_breath_would_push_past_a_deep_breath_is_warned_of(phantom, tmp_path):
+    """The anatomical lung's cavity carries a tidal breath with a dome excursion inside human
+    ranges: no warning. A tall ellipsoid (50 × 40 × 100 mm half-axes) has a small downward-facing
+    cap, so its dome must move far more than a deep breath's 92 mm: warned of at prepare, and the
+    run folds (the warning names the cause of the damage its status reports)."""
+    from _meshes import icosphere
+
+    from lungbench.harness.runner import RunSpec, execute
+
+    fem = registry.create("fem", loading="cavity")
+    fem.prepare(phantom("anatomical:500"), scenarios.get("upright"))
+    assert fem.warning == "" and "warning" not in fem.stats()
+    V, F = icosphere(4)
+    tall = Mesh(V * [50.0, 40.0, 100.0], F, name="tall")
+    fem.prepare(tall, scenarios.get("upright"))
+    assert "diaphragmatic dome" in fem.warning and "more than a deep human breath" in fem.warning
+    assert fem.stats()["warning"] == fem.warning
+    (lung,) = fem.cavity.lungs.values()
+    assert lung.amplitudes[0] * 250.0 > 92.0  # mm per mL (volume_rate 1 mL a unit s) at the tidal volume
+    import meshio
+
+    meshio.write(tmp_path / "tall.obj", meshio.Mesh(tall.vertices, [("triangle", tall.faces)]))
+    s = execute(RunSpec(str(tmp_path / "tall.obj"), "fem", {"loading": "cavity"}))["summary"]
+    assert s["status"] == "degraded" and s["warning"] == fem.warning, s

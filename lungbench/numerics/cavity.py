@@ -186,6 +186,28 @@ def thoracic_cavity(mesh, anatomy, shares: CavityShares, volume_rate: float = 10
     return ThoracicCavity(mesh.vertices, mesh.components, lungs)
 
 
+def dome_warning(cavity: ThoracicCavity, ml_per_unit_s: float = 1.0) -> str:
+    """A one-line warning ("" if none) when a tidal breath (the schedules' default volume a lung)
+    would move a lung's diaphragmatic dome further than a deep human breath does: the lung's
+    downward-facing surface is too small to carry the diaphragm's share (not a lung's shape, or
+    not in RAS), and the surface will likely fold. ``ml_per_unit_s``: the cavity's volume rate
+    (its ``volume_rate`` in mL; 1 by default)."""
+    from lungbench.physiology.human_ranges import range_for
+    from lungbench.physiology.schedules import Schedule
+
+    tidal = Schedule().tidal_ml
+    deep = range_for("diaphragm_excursion_mm", "deep")
+    for c, lung in cavity.lungs.items():
+        peak = lung.amplitudes[0] * tidal / ml_per_unit_s
+        if peak > deep.high:
+            a, b = np.sqrt(np.linalg.eigvalsh(np.linalg.inv(lung.dome_metric)))
+            return (f"lung {c}: a tidal breath ({tidal:g} mL) moves its cavity's diaphragmatic dome {peak:.0f} mm at "
+                    f"the peak, more than a deep human breath ({deep.low:g}–{deep.high:g} mm, {deep.source}): its "
+                    f"downward-facing surface is small (footprint radii {a:.0f} × {b:.0f} mm), so the surface may "
+                    "fold; check that the mesh is a lung with superior +z (--orientation)")
+    return ""
+
+
 #: the hilum's tether: tangential springs (per unit area) of ``TETHER_STRENGTH · μ / R`` at the
 #: hilum's centre, fading as ``exp(−(d/R)²)`` with the distance d, R the hilum region's radius
 TETHER_STRENGTH = 100.0
