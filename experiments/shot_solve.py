@@ -169,11 +169,14 @@ def _cupy_cg(K, t, E, tol: float) -> tuple[int, float, float]:
 def run(cfg: dict, out: Path, progress=None, gpu: bool = False) -> None:
     rows, last_cg = [], {}
     name = "gpu.csv" if gpu else "ladder.csv"
-    for n in cfg["gpu_sizes"] if gpu else cfg["sizes"]:
-        rows += _gpu_rows(cfg, n, last_cg) if gpu else _cpu_rows(cfg, n)
-        write_table(out / name, rows)  # saved as the rows arrive
-        if progress is not None:
-            progress.update(1)
+    try:
+        for n in cfg["gpu_sizes"] if gpu else cfg["sizes"]:
+            rows += _gpu_rows(cfg, n, last_cg) if gpu else _cpu_rows(cfg, n)
+            write_table(out / name, rows)  # saved as the rows arrive
+            if progress is not None:
+                progress.update(1)
+    finally:
+        _mesh_and_strain.cache_clear()  # the largest mesh is not kept for the studies after this one
 
 
 def _amg_form(df: pd.DataFrame) -> tuple[pd.Series, pd.Series]:

@@ -342,6 +342,15 @@ def test_mesh_info_on_a_refused_file_lists_every_check(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "ok   closed:" in out and "FAIL no self-intersection:" in out and "2 component(s)" in out, out
     assert main(["mesh-info", str(tmp_path / "missing.obj")]) == 2 and "every check" not in capsys.readouterr().out
+    V, F = _touching_pair()  # two lungs glued at one vertex: orientation and volume are not judged there
+    main(["mesh-info", _write(tmp_path / "touch.obj", V, F)])
+    out = capsys.readouterr().out
+    assert "FAIL manifold vertices:" in out and "1 vertices" in out and "FAIL orientable" not in out, out
+    assert "encloses volume" not in out and "not checked (non-manifold)" in out
+    fin = np.vstack([a.faces, [[a.faces[0, 0], a.faces[0, 1], 400]]])  # a third face on one edge
+    main(["mesh-info", _write(tmp_path / "fin.obj", np.vstack([a.vertices, [[0.0, 0.0, 500.0]]]), fin)])
+    out = capsys.readouterr().out
+    assert "FAIL manifold edges:" in out and "FAIL orientable" not in out, out
 
 
 def test_memory_is_estimated_from_the_header_before_the_read(tmp_path, monkeypatch):

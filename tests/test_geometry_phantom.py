@@ -139,3 +139,15 @@ def test_a_broken_band_seam_falls_back_to_the_global_hull(monkeypatch):
     faces = ph._hull_faces(n)
     assert calls == [n]  # the whole sphere, once the banded result failed its check
     assert ph._is_closed_manifold(faces, n)
+
+
+def test_surface_measures_of_integer_coordinates():
+    """A unit right tetrahedron given in integers: volume 1/6, the slanted face's area √3/2 and
+    quality 1 (equilateral), the right-angled faces' quality 4√3·(1/2)/4 = √3/2."""
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    volume, area, quality = geometry.surface_measures(V, F)
+    assert volume == pytest.approx(1 / 6)
+    assert np.linalg.norm(area[3]) == pytest.approx(np.sqrt(3) / 2)
+    np.testing.assert_allclose(quality, [np.sqrt(3) / 2] * 3 + [1.0])
+    np.testing.assert_array_equal(geometry.triangle_quality(V, F), quality)

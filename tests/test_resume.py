@@ -102,6 +102,11 @@ def test_a_config_mesh_too_big_for_the_memory_is_refused_before_any_study_runs(m
     check_config_meshes("accuracy", {"meshes": ["phantom:1000000"]})  # about 1.9 GiB: fits
     with pytest.raises(ConfigError, match=r"config accuracy.meshes: a mesh of 10000000 vertices: .*GiB"):
         check_config_meshes("accuracy", {"meshes": ["phantom:1000000", "irregular:phantom:5000000"]})
+    # a size ladder's sizes are checked for their range only: a size too big for this machine is
+    # that run's refusal (a row), not the whole bench's
+    check_config_meshes("scaling", {"sizes": [255, 3_000_000]})
+    with pytest.raises(ConfigError, match="config scaling.sizes: phantom size 10 is out of range"):
+        check_config_meshes("scaling", {"sizes": [10, 3_000_000]})
 
 
 def test_only_into_a_full_bench_keeps_the_other_timings_and_says_where_they_came_from(tmp_path):

@@ -121,27 +121,29 @@ def _refuse_bad_generated(ref: str) -> None:
                         "e.g. phantom:255")
 
 
-def check_reference(ref: str) -> None:
+def check_reference(ref: str, memory: bool = True) -> None:
     """Refuse a mesh reference that :func:`load_mesh` would refuse before building or reading
     the mesh (a bad ``phantom:N``, a size out of range or too big for the memory, a missing file
-    or one of a format meshio does not read, a file too big for the memory by its header): the
-    bench checks its configs' meshes this way before any work."""
+    or one of a format meshio does not read, a file too big for the memory by its header; without
+    ``memory``, the form alone): the bench checks its configs' meshes this way before any work."""
     ref = str(ref)
     for pattern, kind, default in ((PHANTOM, phantom, PHANTOM_DEFAULT_N), (ANATOMICAL, anatomical, ANATOMICAL_DEFAULT_N)):
         match = pattern.match(ref)
         if match:
             n = kind.check_size(match.group(2) or default)
-            check_memory(2 * n if match.group(1) == "-pair" else n)
+            if memory:
+                check_memory(2 * n if match.group(1) == "-pair" else n)
             return
     _refuse_bad_generated(ref)
     if ref.startswith("irregular:"):
         from lungbench.geometry.irregular import parse_irregular
 
         base, n, _ = parse_irregular(ref)
-        check_reference(f"{base}:{2 * n}")
+        check_reference(f"{base}:{2 * n}", memory)
         return
     _check_file(Path(ref), ref)
-    check_memory(estimate_vertices(ref), what=f"{ref}: about")
+    if memory:
+        check_memory(estimate_vertices(ref), what=f"{ref}: about")
 
 
 def _check_file(p: Path, path: str) -> None:
@@ -361,13 +363,17 @@ def survey_file(path: str, units: str | None = "mm") -> list[tuple[str, bool, st
               ("manifold vertices", len(pinched) == 0,
                f"{len(pinched)} vertices where surfaces touch at a point" if r.nonmanifold == 0
                else "not checked (non-manifold edges)")]
-    try:
-        F = _orient_consistently(mesh, name) if r.misoriented else F
-        checks.append(("orientable", True, f"{r.misoriented} edges traversed the same way; faces flipped to agree"
-                       if r.misoriented else "faces agree"))
-    except MeshError:
-        checks.append(("orientable", False, "no consistent orientation (non-orientable)"))
-    if r.boundary == 0 and r.nonmanifold == 0:
+    manifold = r.nonmanifold == 0 and len(pinched) == 0  # orientation and volume mean something
+    if not manifold:
+        checks.append(("orientable", True, "not checked (non-manifold)"))
+    else:
+        try:
+            F = _orient_consistently(mesh, name) if r.misoriented else F
+            checks.append(("orientable", True, f"{r.misoriented} edges traversed the same way; faces flipped to agree"
+                           if r.misoriented else "faces agree"))
+        except MeshError:
+            checks.append(("orientable", False, "no consistent orientation (non-orientable)"))
+    if r.boundary == 0 and manifold:
         with np.errstate(over="ignore", invalid="ignore"):
             volumes = [signed_volume(V, F[mesh.components[F[:, 0]] == c]) for c in range(mesh.n_components)]
         flat = [c for c, v in enumerate(volumes) if not np.isfinite(v) or abs(v) < 1e-12 * scale ** 3]

@@ -87,16 +87,13 @@ def surface_measures(V: np.ndarray, F: np.ndarray) -> tuple[float, np.ndarray, n
     a, b, c = face_corners(V, F)
     volume = float(np.einsum("ij,ij->", a, cross(b, c)) / 6.0)
     ab, ac = b - a, c - a
-    area_vectors = cross(ab, ac)
-    area_vectors *= 0.5
+    area_vectors = 0.5 * cross(ab, ac)
     return volume, area_vectors, _quality_of(area_vectors, ab, ac, c - b)
 
 
 def _quality(a, b, c) -> np.ndarray:
     ab, ac = b - a, c - a
-    area_vectors = cross(ab, ac)
-    area_vectors *= 0.5
-    return _quality_of(area_vectors, ab, ac, c - b)
+    return _quality_of(0.5 * cross(ab, ac), ab, ac, c - b)
 
 
 def _quality_of(area_vectors, ab, ac, bc) -> np.ndarray:

@@ -102,32 +102,34 @@ def study_configs(names, smoke: bool, user: dict | None = None) -> dict:
 
 
 def config_meshes(cfg, where: str = ""):
-    """``(key path, mesh reference)`` of every mesh a study config names: the values of keys
+    """``(key path, mesh reference, is_ladder)`` of every mesh a study config names: the values of keys
     called ``mesh``/``meshes`` or ending in ``_mesh``/``_meshes`` (a string or a list of them;
     "" means a default), in nested tables and lists of tables too; and ``phantom:<n>`` for each
     vertex count of a list called ``sizes`` or ending in ``_sizes`` (the studies' size ladders
-    are phantom sizes)."""
+    are phantom sizes; ``is_ladder`` true)."""
     items = cfg.items() if isinstance(cfg, dict) else enumerate(cfg) if isinstance(cfg, list) else ()
     for key, value in items:
         path = f"{where}.{key}" if where else str(key)
         if isinstance(key, str) and (key in ("mesh", "meshes") or key.endswith(("_mesh", "_meshes"))):
             for ref in [value] if isinstance(value, str) else value if isinstance(value, list) else ():
                 if isinstance(ref, str) and ref:
-                    yield path, ref
+                    yield path, ref, False
         elif isinstance(key, str) and (key == "sizes" or key.endswith("_sizes")) and isinstance(value, list):
             for n in value:
-                yield path, f"phantom:{n}"
+                yield path, f"phantom:{n}", True
         elif isinstance(value, (dict, list)):
             yield from config_meshes(value, path)
 
 
 def check_config_meshes(study: str, cfg: dict) -> None:
-    """Refuse the study's config if a mesh it names cannot load (its form alone: no mesh is built)."""
+    """Refuse the study's config if a mesh it names cannot load (no mesh is built). A size of a
+    ladder is checked for its range only: one too big for this machine's memory is that run's
+    refusal (a row saying so), not the whole bench's, and a run's ``max_vertices`` may skip it."""
     from lungbench.geometry.loading import check_reference
 
-    for path, ref in config_meshes(cfg):
+    for path, ref, is_ladder in config_meshes(cfg):
         try:
-            check_reference(ref)
+            check_reference(ref, memory=not is_ladder)
         except UserError as exc:
             raise ConfigError(f"config {study}.{path}: {exc}") from None  # from the TOML, --config or --set
 
