@@ -49,13 +49,12 @@ from lungbench.core.errors import MeshError, UserError
 from lungbench.geometry.surface import surface_interpolation
 from lungbench.numerics.linear_motion import LinearMotion
 from lungbench.contract.backends import cupy_device_skip
-from lungbench.contract.method import Method
+from lungbench.contract.method import Method, warn_once
 from lungbench.physiology.scenario import point_compliance
 from lungbench.contract.registry import register
 from lungbench.numerics.volume_control import VOLUME_CONTROLS
 
 log = logging.getLogger(__name__)
-_WARNED: set = set()  # (mesh hash, warning) pairs already logged
 
 UNIT_PRESSURE = 1e-4  # MPa (1 cmH₂O ≈ 0.98e-4 MPa); the frame's s scales it
 
@@ -145,9 +144,7 @@ class Fem(Method):
             self.shares = cavity_shares(scenario.posture, share)
             self.cavity = thoracic_cavity(solid, lung_anatomy(mesh), self.shares)
             self.warning = dome_warning(self.cavity)
-            if self.warning and (mesh.content_hash, self.warning) not in _WARNED:  # once per mesh and words
-                _WARNED.add((mesh.content_hash, self.warning))
-                log.warning("fem on %s: %s", mesh.name, self.warning)
+            warn_once(log, "fem", mesh, self.warning)
             mu = float(np.mean(young)) / (2.0 * (1.0 + p["poisson"]))
             tether = hilum_tether(mesh, lung_anatomy(mesh), mu, p["tether"]) if p["tether"] > 0 else None
             self.held = None if tether is not None else fixed

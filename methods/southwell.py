@@ -41,13 +41,12 @@ import lungbench.numerics.directions as dirs
 from lungbench.numerics import shooting
 from lungbench.core.errors import UserError
 from lungbench.numerics.linear_motion import LinearMotion, precombined_update
-from lungbench.contract.method import Method
+from lungbench.contract.method import Method, warn_once
 from lungbench.contract.backends import BACKENDS, DEVICES, device_skip, validate_backend
 from lungbench.contract.registry import register
 from lungbench.numerics.volume_control import VOLUME_CONTROLS
 
 log = logging.getLogger(__name__)
-_WARNED: set = set()
 
 
 #: the valence range of a near-regular mesh (the phantom's Fibonacci lattice: 5 to 7)
@@ -159,11 +158,7 @@ class Southwell(Method):
         device = p["device"] if self._on_device else None
         warnings = [dirs.fold_warning(p["direction"], mesh, device), valence_warning(p, mesh)]
         self.warning = "; ".join(w for w in warnings if w)
-        if self.warning:
-            key = (mesh.content_hash, self.warning)  # the same words about the same mesh: logged once
-            if key not in _WARNED:
-                _WARNED.add(key)
-                log.warning("southwell on %s: %s", mesh.name, self.warning)
+        warn_once(log, "southwell", mesh, self.warning)
         if self._on_device and p["direction"] == "paper":
             from lungbench.numerics.kernels import southwell_warp
 

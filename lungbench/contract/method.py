@@ -14,6 +14,7 @@ one scalar share :class:`lungbench.numerics.volume_control.CubicVolumeControl`.
 """
 from __future__ import annotations
 
+import logging
 from typing import Any, Callable
 
 import numpy as np
@@ -21,6 +22,18 @@ import numpy as np
 from lungbench.core.errors import UserError
 from lungbench.geometry.mesh import Mesh
 from lungbench.physiology.scenario import Scenario
+
+
+_WARNED: set = set()  # (logger, mesh hash, words) already logged
+
+
+def warn_once(log: logging.Logger, method: str, mesh: Mesh, words: str) -> None:
+    """Log ``words`` (nothing if empty) about ``mesh`` as ``method``'s warning, once per logger,
+    mesh and words: a ladder or sweep that prepares the same mesh again does not repeat it."""
+    key = (log.name, mesh.content_hash, words)
+    if words and key not in _WARNED:
+        _WARNED.add(key)
+        log.warning("%s on %s: %s", method, mesh.name, words)
 
 
 def format_label(name: str, params: dict) -> str:

@@ -31,6 +31,8 @@ from scipy.spatial import cKDTree
 from lungbench.core.errors import MeshError
 from lungbench.geometry.surface import face_area_vectors, scatter_faces_to_vertices
 from lungbench.physiology.breathing_mechanics import DOME_POWER, RIB_LEVEL_POWER, CavityShares
+from lungbench.physiology.human_ranges import range_for
+from lungbench.physiology.schedules import Schedule
 
 #: the surface facing down more steeply than this (n·superior < −it) makes the diaphragmatic footprint
 FOOTPRINT_NORMAL = 0.5
@@ -192,9 +194,6 @@ def dome_warning(cavity: ThoracicCavity, ml_per_unit_s: float = 1.0) -> str:
     downward-facing surface is too small to carry the diaphragm's share (not a lung's shape, or
     not in RAS), and the surface will likely fold. ``ml_per_unit_s``: the cavity's volume rate
     (its ``volume_rate`` in mL; 1 by default)."""
-    from lungbench.physiology.human_ranges import range_for
-    from lungbench.physiology.schedules import Schedule
-
     tidal = Schedule().tidal_ml
     deep = range_for("diaphragm_excursion_mm", "deep")
     for c, lung in cavity.lungs.items():
