@@ -20,6 +20,7 @@ import io
 import os
 import re
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -307,43 +308,103 @@ def _cleaned(V: np.ndarray, F: np.ndarray, name: str):
 def _repair(V: np.ndarray, F: np.ndarray, name: str) -> Mesh:
     n_input = len(V)
     V, F, vertex_map, scale = _cleaned(V, F, name)
-    mesh = Mesh(V, F, name=name)
-    report = mesh.edge_report
-    if report.boundary:
-        raise MeshError(f"{name}: the surface is open ({report.boundary} boundary edges); close its holes before loading")
-    if report.nonmanifold:
-        raise MeshError(f"{name}: {report.nonmanifold} non-manifold edges (shared by 3+ faces); split or clean them before loading")
-    pinched = mesh.nonmanifold_vertices
-    if len(pinched):
-        raise MeshError(f"{name}: {len(pinched)} non-manifold vertices (surfaces touching at a point, e.g. vertex "
-                        f"{int(pinched[0])}); separate the surfaces there before loading")
-    if report.misoriented:
-        F = _orient_consistently(mesh, name)
-        mesh = Mesh(V, F, name=name)
-    F = mesh.faces.copy()
-    for label in range(mesh.n_components):
-        in_component = mesh.components[F[:, 0]] == label
-        with np.errstate(over="ignore", invalid="ignore"):
-            vol = signed_volume(V, F[in_component])
-        if not np.isfinite(vol):
-            raise MeshError(f"{name}: coordinates so large that the volume overflows; rescale the mesh (--units)")
-        if vol == 0 or abs(vol) < 1e-12 * scale**3:
-            raise MeshError(f"{name}: component {label} encloses zero volume; it is flat or self-cancelling")
-        if vol < 0:
-            F[in_component] = F[in_component][:, ::-1]
-    if len(F) <= SELF_INTERSECTION_MAX_FACES:
-        crossing = self_intersections(V, F, limit=1000)
-        if len(crossing):
-            a, b = (int(x) for x in crossing[0])
-            raise MeshError(f"{name}: the surface intersects itself ({len(crossing)}{'+' if len(crossing) >= 1000 else ''} "
-                            f"crossing face pairs, e.g. faces {a} and {b}); fix the overlap (or separate overlapping "
-                            "lungs) before loading")
-    else:
-        note(f"{name}: {len(F)} faces, above {SELF_INTERSECTION_MAX_FACES}: not checked for self-intersection")
-    mesh = Mesh(V, F, name=name)
+    checks = _SurfaceChecks(V, F, name, scale)
+    for check in checks:
+        if not check.passed:
+            raise MeshError(check.refusal)
+        if not check.checked:
+            note(f"{name}: {check.found}")
+    mesh = Mesh(V, checks.faces, name=name)
     identity = len(vertex_map) == len(V) and np.array_equal(vertex_map, np.arange(len(V)))
     mesh.input_vertex_map = None if identity and n_input == len(V) else vertex_map
     return mesh
+
+
+@dataclass(frozen=True)
+class SurfaceCheck:
+    """One check of a cleaned surface: what it found and, when it failed, the loader's refusal."""
+
+    name: str
+    passed: bool
+    found: str
+    refusal: str = ""
+    checked: bool = True
+
+
+class _SurfaceChecks:
+    """The checks a surface must pass to load, in order, each judged only where the ones it rests
+    on hold (orientation and volume mean something only on a manifold surface). Iterating yields
+    :class:`SurfaceCheck` items: :func:`repair` stops at the first failure, :func:`survey_file`
+    lists them all. ``faces`` holds the faces as far as the checks got: flipped to agree, then
+    outward."""
+
+    def __init__(self, V: np.ndarray, F: np.ndarray, name: str, scale: float):
+        self.V, self.faces, self.name, self.scale = V, F, name, scale
+
+    def __iter__(self):
+        name, V = self.name, self.V
+        mesh = Mesh(V, self.faces, name=name)
+        r = mesh.edge_report
+        yield SurfaceCheck("closed", r.boundary == 0,
+                           f"{r.boundary} boundary edges" + ("; close the holes" if r.boundary else ""),
+                           f"{name}: the surface is open ({r.boundary} boundary edges); close its holes before loading")
+        yield SurfaceCheck("manifold edges", r.nonmanifold == 0, f"{r.nonmanifold} edges shared by 3+ faces",
+                           f"{name}: {r.nonmanifold} non-manifold edges (shared by 3+ faces); split or clean them "
+                           "before loading")
+        if r.nonmanifold:
+            yield SurfaceCheck("manifold vertices", True, "not checked (non-manifold edges)", checked=False)
+            yield SurfaceCheck("orientable", True, "not checked (non-manifold)", checked=False)
+        else:
+            pinched = mesh.nonmanifold_vertices
+            yield SurfaceCheck("manifold vertices", len(pinched) == 0,
+                               f"{len(pinched)} vertices where surfaces touch at a point",
+                               f"{name}: {len(pinched)} non-manifold vertices (surfaces touching at a point, e.g. vertex "
+                               f"{int(pinched[0]) if len(pinched) else -1}); separate the surfaces there before loading")
+            if len(pinched):
+                yield SurfaceCheck("orientable", True, "not checked (non-manifold)", checked=False)
+            else:
+                yield from self._orientation_and_volume(mesh, r)
+        F = self.faces
+        if len(F) <= SELF_INTERSECTION_MAX_FACES:
+            crossing = self_intersections(V, F, limit=1000)
+            count = f"{len(crossing)}{'+' if len(crossing) >= 1000 else ''}"
+            a, b = (int(x) for x in crossing[0]) if len(crossing) else (-1, -1)
+            yield SurfaceCheck("no self-intersection", len(crossing) == 0, f"{count} crossing face pairs",
+                               f"{name}: the surface intersects itself ({count} crossing face pairs, e.g. faces {a} "
+                               f"and {b}); fix the overlap (or separate overlapping lungs) before loading")
+        else:
+            yield SurfaceCheck("no self-intersection", True, f"{len(F)} faces, above {SELF_INTERSECTION_MAX_FACES}: "
+                               "not checked for self-intersection", checked=False)
+
+    def _orientation_and_volume(self, mesh: Mesh, r):
+        name, V = self.name, self.V
+        try:
+            F = _orient_consistently(mesh, name) if r.misoriented else mesh.faces
+        except MeshError as e:
+            yield SurfaceCheck("orientable", False, "no consistent orientation (non-orientable)", str(e))
+            return
+        yield SurfaceCheck("orientable", True, f"{r.misoriented} edges traversed the same way; faces flipped to agree"
+                           if r.misoriented else "faces agree")
+        if r.boundary:
+            return  # an open surface encloses nothing to judge
+        F = F.copy()
+        components = mesh.components[F[:, 0]]
+        for label in range(mesh.n_components):
+            in_component = components == label
+            with np.errstate(over="ignore", invalid="ignore"):
+                vol = signed_volume(V, F[in_component])
+            if not np.isfinite(vol):
+                yield SurfaceCheck("encloses volume", False, f"component {label}'s volume overflows",
+                                   f"{name}: coordinates so large that the volume overflows; rescale the mesh (--units)")
+                return
+            if vol == 0 or abs(vol) < 1e-12 * self.scale**3:
+                yield SurfaceCheck("encloses volume", False, f"component {label} encloses none",
+                                   f"{name}: component {label} encloses zero volume; it is flat or self-cancelling")
+                return
+            if vol < 0:
+                F[in_component] = F[in_component][:, ::-1]
+        self.faces = F
+        yield SurfaceCheck("encloses volume", True, f"{mesh.n_components} component(s), each enclosing volume")
 
 
 def survey_file(path: str, units: str | None = "mm") -> list[tuple[str, bool, str]]:
@@ -353,39 +414,10 @@ def survey_file(path: str, units: str | None = "mm") -> list[tuple[str, bool, st
     name = Path(path).name
     V0, F0 = read_triangle_soup(path, units)
     V, F, _, scale = _cleaned(V0, F0, name)
-    mesh = Mesh(V, F, name=name)
-    r = mesh.edge_report
-    pinched = mesh.nonmanifold_vertices if r.nonmanifold == 0 else np.zeros(0, dtype=np.int64)
-    checks = [("repairs", True, f"{len(V0)} -> {len(V)} vertices, {len(F0)} -> {len(F)} faces "
-                                "(merged, degenerate, duplicate and unused ones dropped)"),
-              ("closed", r.boundary == 0, f"{r.boundary} boundary edges" + ("; close the holes" if r.boundary else "")),
-              ("manifold edges", r.nonmanifold == 0, f"{r.nonmanifold} edges shared by 3+ faces"),
-              ("manifold vertices", len(pinched) == 0,
-               f"{len(pinched)} vertices where surfaces touch at a point" if r.nonmanifold == 0
-               else "not checked (non-manifold edges)")]
-    manifold = r.nonmanifold == 0 and len(pinched) == 0  # orientation and volume mean something
-    if not manifold:
-        checks.append(("orientable", True, "not checked (non-manifold)"))
-    else:
-        try:
-            F = _orient_consistently(mesh, name) if r.misoriented else F
-            checks.append(("orientable", True, f"{r.misoriented} edges traversed the same way; faces flipped to agree"
-                           if r.misoriented else "faces agree"))
-        except MeshError:
-            checks.append(("orientable", False, "no consistent orientation (non-orientable)"))
-    if r.boundary == 0 and manifold:
-        with np.errstate(over="ignore", invalid="ignore"):
-            volumes = [signed_volume(V, F[mesh.components[F[:, 0]] == c]) for c in range(mesh.n_components)]
-        flat = [c for c, v in enumerate(volumes) if not np.isfinite(v) or abs(v) < 1e-12 * scale ** 3]
-        checks.append(("encloses volume", not flat, f"components {flat} enclose none" if flat
-                       else f"{mesh.n_components} component(s), each enclosing volume"))
-    if len(F) <= SELF_INTERSECTION_MAX_FACES:
-        crossing = self_intersections(V, F, limit=1000)
-        checks.append(("no self-intersection", len(crossing) == 0,
-                       f"{len(crossing)}{'+' if len(crossing) >= 1000 else ''} crossing face pairs"))
-    else:
-        checks.append(("no self-intersection", True, f"not checked ({len(F)} faces, above {SELF_INTERSECTION_MAX_FACES})"))
-    return checks
+    repairs = ("repairs", True, f"{len(V0)} -> {len(V)} vertices, {len(F0)} -> {len(F)} faces "
+                                "(merged, degenerate, duplicate and unused ones dropped)")
+    with np.errstate(over="ignore", invalid="ignore"):
+        return [repairs] + [(c.name, c.passed, c.found) for c in _SurfaceChecks(V, F, name, scale)]
 
 
 def _merge_close_vertices(V: np.ndarray, F: np.ndarray):
