@@ -533,3 +533,28 @@ def test_components_follow_the_first_vertex():
     assert mesh.components[0] == 0 and mesh.components[150] == 1
     interleaved = Mesh(V[::-1], (199 - np.vstack([b.faces, a.faces + 100]))[:, ::-1])
     assert interleaved.components[0] == 0 and interleaved.components[199] == 1
+
+
+def test_a_mesh_file_whose_start_is_not_its_format_is_refused_before_the_bench_runs(tmp_path):
+    """A file of a known extension whose start is not that format (an empty file, a PLY without
+    'ply', an OFF without 'OFF', an STL neither 'solid' text nor binary of its size, a small OBJ
+    without a vertex line) is refused by check_reference, so the bench refuses it up front; a real
+    file of each format passes."""
+    from lungbench.geometry.loading import check_reference
+
+    m = lung_phantom(200)
+    for ext in ("ply", "off", "stl", "obj"):
+        good = _write(tmp_path / f"good.{ext}", m.vertices, m.faces)
+        check_reference(good)
+        load_mesh(good)
+    (tmp_path / "ascii.stl").write_text("  solid x\nendsolid x\n")
+    check_reference(str(tmp_path / "ascii.stl"))  # a text STL passes the start check (it is empty, later)
+    broken = {"empty.obj": b"", "nope.ply": b"format ascii 1.0\nelement vertex 3\n",
+              "nope.off": b"# a comment\n3 1 0\n0 0 0\n", "nope.stl": b"\x00" * 80 + b"\x05\x00\x00\x00" + b"\x00" * 10,
+              "nope.obj": b"# exported by nothing\nf 1 2 3\n"}
+    for name, data in broken.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(MeshError, match="cannot read it as a mesh"):
+            check_reference(str(tmp_path / name))
+        with pytest.raises(MeshError, match="cannot read it as a mesh"):
+            load_mesh(str(tmp_path / name))

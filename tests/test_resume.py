@@ -77,6 +77,8 @@ def test_a_config_mesh_that_cannot_load_is_refused_before_any_study_runs(tmp_pat
     (out / "metadata.json").write_text("{}")
     notes = tmp_path / "notes.txt"
     notes.write_text("not a mesh")
+    truncated = tmp_path / "lung.ply"
+    truncated.write_bytes(b"")
     for setting, words in [('stiffness.mesh="nope.stl"', "config stiffness.mesh: nope.stl: no such file"),
                            ('accuracy.meshes=["anatomical:255", "phantom:10"]',
                             "config accuracy.meshes: phantom size 10 is out of range"),
@@ -85,7 +87,8 @@ def test_a_config_mesh_that_cannot_load_is_refused_before_any_study_runs(tmp_pat
                            ("convergence.resolution_sizes=[255, 10]",
                             "config convergence.resolution_sizes: phantom size 10 is out of range"),
                            ('scaling.sizes=[255, "4k"]', "sizes must be a list of ints, got str '4k'"),
-                           (f'stiffness.mesh="{notes}"', "cannot read .txt files")]:
+                           (f'stiffness.mesh="{notes}"', "cannot read .txt files"),
+                           (f'stiffness.mesh="{truncated}"', "cannot read it as a mesh (the file is empty")]:
         p = subprocess.run([sys.executable, "-m", "lungbench", "bench", "--smoke", "--set", setting, "--out", str(out)],
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 2 and words in p.stderr, p.stderr

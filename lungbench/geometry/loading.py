@@ -158,6 +158,39 @@ def _check_file(p: Path, path: str) -> None:
     if not any(name.endswith(ext) for ext in meshio.extension_to_filetypes):
         raise MeshError(f"{path}: cannot read {p.suffix or 'extension-less'} files; use a format meshio reads "
                         "(stl, obj, ply, off, vtk, vtu, msh, ...)")
+    broken = _broken_header(p)
+    if broken:
+        raise MeshError(f"{path}: cannot read it as a mesh ({broken}); is it complete? re-export it")
+
+
+def _broken_header(p: Path) -> str:
+    """What is wrong with the start of a mesh file of a format whose start we know ("" when it
+    looks readable or the format's start is not checked): an empty file, a PLY without its
+    ``ply`` line, an OFF without ``OFF``, an STL neither ``solid ...`` text nor binary of its
+    size, an OBJ (read whole when small) without a vertex line."""
+    try:
+        size = p.stat().st_size
+        with open(p, "rb") as fh:
+            head = fh.read(65536)
+    except OSError as e:
+        return f"cannot be read ({e.strerror or e})"
+    if size == 0:
+        return "the file is empty, 0 bytes"
+    suffix = p.suffix.lower()
+    if suffix == ".ply" and not head.startswith(b"ply"):
+        return "not a PLY file (it does not start with 'ply')"
+    if suffix == ".off":
+        first = next((ln.strip() for ln in head.split(b"\n") if ln.strip() and not ln.lstrip().startswith(b"#")), b"")
+        if not first.upper().endswith(b"OFF") and not first.upper().startswith(b"OFF"):
+            return "not an OFF file (its first line is not 'OFF')"
+    if suffix == ".stl":
+        binary = size >= 84 and 84 + 50 * int(np.frombuffer(head[80:84], dtype="<u4")[0]) == size
+        if not binary and not head.lstrip().lower().startswith(b"solid"):
+            return ("not an STL file (neither text starting with 'solid' nor binary with as many bytes as "
+                    "its triangle count says)")
+    if suffix == ".obj" and size <= len(head) and not re.search(rb"(?m)^\s*v\s", head):
+        return "an OBJ file without a single vertex line 'v x y z'"
+    return ""
 
 
 _UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
