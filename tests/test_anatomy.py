@@ -289,6 +289,28 @@ def test_exports_write_back_in_the_file_frame(tmp_path):
     assert np.allclose(written, lps + [-1.0, -2.0, 3.0])  # LPS: right is -x, anterior is -y
 
 
+def test_exports_write_back_in_the_file_units_and_frame(tmp_path):
+    """A file in metres and LPS, read with --units m --orientation LPS: the exported rest mesh,
+    every frame and its displacement are in metres and LPS again."""
+    from lungbench.harness.export import writers
+
+    m = lung_phantom(300)
+    lps_m = (from_ras(m.vertices, "LPS") + [250.0, 40.0, -30.0]) / 1000.0
+    path = tmp_path / "lps_m.ply"
+    meshio.write(path, meshio.Mesh(lps_m, [("triangle", m.faces)]))
+    mesh = load_mesh(str(path), units="m", orientation="LPS")
+    assert mesh.volume == pytest.approx(m.volume, rel=1e-9)  # lungbench itself works in mm
+    ply, obj = writers("ply,obj", tmp_path / "out", mesh, {})
+    for w in (ply, obj):
+        w.add(0.0, mesh.vertices + [1.0, 2.0, 3.0])  # mm, RAS
+        w.close()
+    moved = lps_m + np.array([-1.0, -2.0, 3.0]) / 1000.0
+    assert np.allclose(meshio.read(next((tmp_path / "out").rglob("*.obj"))).points, moved, rtol=0, atol=1e-9)
+    frame = meshio.read(next((tmp_path / "out").rglob("*.ply")))
+    assert np.allclose(frame.points, moved, rtol=0, atol=1e-9)
+    assert np.allclose(frame.point_data["displacement_x"], -0.001) and np.allclose(frame.point_data["displacement_z"], 0.003)
+
+
 def test_mesh_info_prints_frame_side_and_hilum(capsys, tmp_path):
     from lungbench.cli.main import main
 

@@ -257,6 +257,44 @@ def test_a_mesh_in_metres_needs_units(tmp_path, capsys):
                  "--out", str(tmp_path / "o")]) == 0
 
 
+def test_units_that_make_no_lung_are_refused_even_when_given(tmp_path, capsys):
+    """A millimetre file run with --units m (a lung of ~1e12 mL) or cm is refused in one line
+    naming the units that fit, and an earlier output stays as it was; a small lung with its
+    units given (a few mL: an animal's) is only noted."""
+    m = lung_phantom(255)
+    path = _write(tmp_path / "lung_mm.obj", m.vertices, m.faces)
+    out = tmp_path / "o"
+    assert main(["deform", "--mesh", path, "--method", "southwell", "--param", "solver=cg", "--out", str(out)]) == 0
+    before = _snapshot(out)
+    for units in ("m", "cm"):
+        _one_line_exit_2(capsys, ["deform", "--mesh", path, "--units", units, "--method", "southwell",
+                                  "--out", str(out)], f"--units {units}")
+    assert _snapshot(out) == before
+    assert main(["deform", "--mesh", path, "--units", "cm", "--method", "southwell", "--out", str(out)]) == 2
+    assert "looks like it is in mm" in capsys.readouterr().err
+    small = _write(tmp_path / "small.obj", m.vertices / 8.0, m.faces)  # 1/512 of the volume: a few mL
+    assert main(["deform", "--mesh", small, "--units", "mm", "--method", "southwell", "--param", "solver=cg",
+                 "--schedule-param", "tidal_ml=0.5", "--out", str(tmp_path / "small")]) == 0
+    assert "note:" in capsys.readouterr().err
+
+
+def test_a_mesh_file_cut_short_inside_is_refused_asking_whether_it_is_complete(tmp_path, capsys):
+    """A binary PLY and a text STL cut in the middle (their start is fine) are refused in one
+    line that asks whether the file is complete."""
+    m = lung_phantom(255)
+    for ext, kw in (("ply", {"binary": True}), ("stl", {"binary": False})):
+        whole = tmp_path / f"whole.{ext}"
+        _write(whole, m.vertices, m.faces, **kw)
+        data = whole.read_bytes()
+        cut = tmp_path / f"cut.{ext}"
+        cut.write_bytes(data[: len(data) // 2 + 3])
+        capsys.readouterr()  # meshio's own chatter while writing the whole file
+        with pytest.raises(MeshError, match="is it complete|is the file complete"):
+            load_mesh(str(cut))
+        _one_line_exit_2(capsys, ["deform", "--mesh", str(cut), "--method", "southwell", "--out",
+                                  str(tmp_path / f"o_{ext}")], "complete")
+
+
 def _touching_pair():
     a = lung_phantom(300)
     tip = int(np.argmin(a.vertices[:, 0]))  # the right lung's medial-most vertex

@@ -25,7 +25,7 @@ DEFORM = ["deform", "--mesh", "phantom:255", "--method", "southwell", "--param",
 
 def test_every_export_reads_back_as_the_frames_written(tmp_path):
     out = tmp_path / "run"
-    assert main([*DEFORM, "--export", "pvd,xdmf,obj,ply,gif", "--out", str(out)]) == 0
+    assert main([*DEFORM, "--export", "pvd,xdmf,obj,ply,stl,gif", "--out", str(out)]) == 0
     rest = lung_phantom(255).vertices
     metrics = pd.read_csv(out / "metrics.csv")
     n = len(metrics)
@@ -47,6 +47,8 @@ def test_every_export_reads_back_as_the_frames_written(tmp_path):
         ply = meshio.read(out / "ply" / f"frame_{k:04d}.ply")
         np.testing.assert_allclose(ply.points, frames[k], atol=1e-9)
         np.testing.assert_allclose(ply.point_data["displacement_x"], frames[k][:, 0] - rest[:, 0], atol=1e-9)
+        stl = load_mesh(str(out / "stl" / f"frame_{k:04d}.stl"))  # binary STL: float32 triangles, the reader's order
+        assert stl.n_vertices == len(rest) and stl.volume / 1000 == pytest.approx(metrics.target_volume_ml[k], rel=1e-5)
     from PIL import Image
 
     with Image.open(out / "breathing.gif") as gif:
@@ -115,7 +117,7 @@ def _spec9_cases(tmp_path):
         (["deform", "--mesh", "phantom:255", "--method", "mass_spring", "--param", "dt=0", "--out", o], "dt"),
         (["deform", "--mesh", "phantom:255", "--method", "southwell", "--scenario", "x", "--out", o], "valid scenarios"),
         (["deform", "--mesh", "phantom:255", "--method", "southwell", "--schedule", "x", "--out", o], "valid schedules"),
-        (["deform", "--mesh", "phantom:255", "--method", "southwell", "--export", "avi", "--out", o], "valid: gif, obj, ply, pvd, xdmf"),
+        (["deform", "--mesh", "phantom:255", "--method", "southwell", "--export", "avi", "--out", o], "valid: gif, obj, ply, pvd, stl, xdmf"),
         (["deform", "--mesh", "phantom:255", "--method", "southwell", "--lung-shares", "1,2", "--out", o], "one per lung"),
         (["bench", "--only", "nope", "--out", str(tmp_path / "b")], "valid experiments"),
         (["report", str(tmp_path / "nothing")], "metadata.json"),

@@ -52,7 +52,7 @@ def test_flipped_triangles_make_the_run_degraded_not_stopped(dented):
     frames = record["frames"]
     assert len(frames) == record["summary"]["n_frames"]  # every frame ran
     degraded = [f for f in frames if f["status"] == "degraded"]
-    assert degraded and all("flipped triangles" in f["reason"] for f in degraded)
+    assert degraded and all("flipped triangle" in f["reason"] for f in degraded)
     assert all(f["flipped_triangles"] > 0 for f in degraded)
     assert all(f["status"] == "ok" for f in frames if f not in degraded)
     summary = record["summary"]
@@ -94,7 +94,7 @@ def test_quality_floor_and_spike_factor_in_frame_metrics():
 def test_paper_reading_degrades_on_an_irregular_mesh_cotan_does_not():
     spec = dict(schedule={"name": "sine"})
     paper = execute(RunSpec("irregular:phantom:4000:1", "southwell", {"solver": "cg"}, **spec))["summary"]
-    assert paper["status"] == "degraded" and "flipped triangles" in paper["reason"]
+    assert paper["status"] == "degraded" and "flipped triangle" in paper["reason"]
     cotan = execute(RunSpec("irregular:phantom:4000:1", "southwell", {"solver": "cg", "weights": "cotan"}, **spec))
     assert cotan["summary"]["status"] == "ok"
 

@@ -70,10 +70,8 @@ def _anatomy_options(args) -> dict:
 
 
 def cmd_mesh_info(args) -> int:
-    from lungbench.geometry.loading import load_mesh
+    from lungbench.geometry.loading import check_units, load_mesh, volume_note
     from lungbench.physiology.schedules import ML
-
-    from lungbench.geometry.loading import volume_note
 
     try:
         mesh = load_mesh(args.path, units=args.units or "mm", **_anatomy_options(args))
@@ -105,6 +103,11 @@ def cmd_mesh_info(args) -> int:
     note = volume_note(mesh, args.units or "mm")
     if note and args.units is None:
         note += "; deform refuses it until --units is given"
+    elif note:
+        try:
+            check_units(mesh, args.units)
+        except UserError as exc:
+            note = f"{exc}; deform refuses it"
     print(f"volume check: {note or 'plausible for a lung (50 mL to 10 L each)'}")
     if getattr(mesh, "input_vertex_map", None) is not None:
         print("vertex order: vertices merged or dropped; deform writes vertex_map.csv (file index -> mesh index)")

@@ -67,6 +67,8 @@ def load_mesh(ref: str, units: str = "mm", orientation: str = INTERNAL, side: st
         F = mesh.faces[:, ::-1] if is_mirror(code) else mesh.faces
         mesh = Mesh(to_ras(mesh.vertices, code), F, name=mesh.name)
         mesh.orientation = code
+    if not generated and units != "mm":
+        mesh.units = units  # exports write back in the file's units
     if side is not None:
         sides = tuple(s.strip().lower() for s in str(side).split(","))
         if any(s not in ("right", "left") for s in sides) or len(sides) != mesh.n_components:
@@ -80,7 +82,7 @@ def load_mesh(ref: str, units: str = "mm", orientation: str = INTERNAL, side: st
             points = np.zeros((0, 0))
         if points.ndim != 2 or points.shape[1:] != (3,) or len(points) == 0:
             raise UserError(f"--hilum {hilum!r}: give X,Y,Z in the file's frame and units (several: X,Y,Z;X,Y,Z)")
-        mesh.hilum_override = to_ras(points * _UNITS.get(units, 1.0), code)
+        mesh.hilum_override = to_ras(points * MM_PER_UNIT.get(units, 1.0), code)
     return mesh
 
 
@@ -193,27 +195,45 @@ def _broken_header(p: Path) -> str:
     return ""
 
 
-_UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+#: millimetres in one unit of a mesh file's coordinates (``--units``)
+MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 #: a lung's plausible volume range, mL (a neonate's lung to beyond a large adult's TLC)
 PLAUSIBLE_LUNG_ML = (50.0, 10_000.0)
+#: with explicit ``--units`` a volume this far outside the plausible range (either way) is no
+#: lung of any size (a small animal's lung is only noted): the units are wrong
+ABSURD_FACTOR = 100.0
 
 
 def check_units(mesh: Mesh, units: str | None) -> None:
     """Refuse a mesh whose lung volumes are implausible in millimetres when ``units`` was not
-    given (``None``); with explicit ``--units`` the caller only notes it (:func:`volume_note`)."""
+    given (``None``); with explicit ``--units`` refuse only a volume :data:`ABSURD_FACTOR`
+    outside the plausible range (the caller notes a merely implausible one, :func:`volume_note`)."""
     if units is None:
         problem = volume_note(mesh, "mm")
         if problem:
             raise UserError(problem.replace("pass --units accordingly",
                                             "pass --units accordingly (or --units mm to run it as it is)"))
+        return
+    lo, hi = PLAUSIBLE_LUNG_ML
+    for v in _lung_volumes_ml(mesh):
+        if not lo / ABSURD_FACTOR <= v <= hi * ABSURD_FACTOR:
+            right = [u for u, mm in MM_PER_UNIT.items()
+                     if lo <= v * (mm / MM_PER_UNIT[units]) ** 3 <= hi]
+            hint = f"the file looks like it is in {' or '.join(right)}" if right else "check the file's scale"
+            raise UserError(f"a lung of {v:.3g} mL read in {units} (--units {units}) is no lung's volume "
+                            f"({lo:g} mL to {hi / 1000:g} L); {hint}: pass the right --units")
+
+
+def _lung_volumes_ml(mesh: Mesh) -> list[float]:
+    if mesh.n_components > 1:
+        return [mesh.component_submesh(c).volume / 1000.0 for c in range(mesh.n_components)]
+    return [mesh.volume / 1000.0]
 
 
 def volume_note(mesh: Mesh, units: str = "mm") -> str:
     """A hint when a lung's volume is implausible in the given units ("" when it is fine)."""
     lo, hi = PLAUSIBLE_LUNG_ML
-    volumes = [mesh.component_submesh(c).volume / 1000.0 for c in range(mesh.n_components)] \
-        if mesh.n_components > 1 else [mesh.volume / 1000.0]
-    for v in volumes:
+    for v in _lung_volumes_ml(mesh):
         if not lo <= v <= hi:
             guess = {"mm": "cm or m", "cm": "mm or m", "m": "mm or cm"}[units]
             return (f"a lung of {v:.3g} mL read in {units} is not a lung's volume ({lo:g} mL to {hi:g} L); "
@@ -265,8 +285,8 @@ def read_triangle_soup(path: str, units: str | None = "mm") -> tuple[np.ndarray,
 
     p = Path(path)
     units = units or "mm"
-    if units not in _UNITS:
-        raise UserError(f"unknown units {units!r}; valid: {', '.join(_UNITS)}")
+    if units not in MM_PER_UNIT:
+        raise UserError(f"unknown units {units!r}; valid: {', '.join(MM_PER_UNIT)}")
     _check_file(p, path)
     check_memory(estimate_vertices(p), what=f"{path}: about")  # before the read, from header and size
     chatter = io.StringIO()  # meshio prints its own messages (and exits on some broken files)
@@ -281,7 +301,8 @@ def read_triangle_soup(path: str, units: str | None = "mm") -> tuple[np.ndarray,
         said = " ".join(chatter.getvalue().split()) or "the reader gave up"
         raise MeshError(f"{path}: cannot read it as a mesh ({said}); is the file complete?") from None
     except Exception as exc:  # noqa: BLE001 - meshio raises many kinds for a broken file
-        raise MeshError(f"{path}: cannot read it as a mesh ({type(exc).__name__}: {exc})") from None
+        raise MeshError(f"{path}: cannot read it as a mesh ({type(exc).__name__}: {exc}); is it complete? "
+                        "re-export it") from None
     check_memory(len(m.points))
     points = np.asarray(m.points, dtype=float)
     if points.ndim != 2 or points.shape[1] not in (2, 3) or len(points) == 0:
@@ -301,7 +322,7 @@ def read_triangle_soup(path: str, units: str | None = "mm") -> tuple[np.ndarray,
                 faces.append(data[:, [0, j, j + 1]])
     if not faces:
         raise MeshError(f"{path}: holds no triangles or polygons; lungbench needs a surface mesh")
-    return points * _UNITS[units], np.concatenate(faces)
+    return points * MM_PER_UNIT[units], np.concatenate(faces)
 
 
 def repair(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> Mesh:

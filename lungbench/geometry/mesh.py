@@ -43,6 +43,9 @@ class Mesh:
     #: the patient frame of the file the vertices came from (they are always RAS here); set by
     #: loading from ``--orientation``, so that exports can write back in the file's frame
     orientation: str = "RAS"
+    #: the units of the file's coordinates (``--units``; they are always mm here); set by
+    #: loading, so that exports write back in them
+    units: str = "mm"
     #: anatomy overrides set by loading (:mod:`lungbench.geometry.anatomy`): a side per lung
     #: (``--side``) and ``(k, 3)`` RAS hilum points (``--hilum``); None = found from the shape
     side_override: tuple | None = None

@@ -25,6 +25,7 @@ from lungbench.core.errors import UserError
 from lungbench.core.files import atomic_path, atomic_write_text
 from lungbench.core.registry import Registry
 from lungbench.geometry.mesh import Mesh
+from lungbench.geometry.loading import MM_PER_UNIT
 from lungbench.geometry.orientation import from_ras, is_mirror
 
 #: export format -> ``make(out_dir, mesh, static_fields, fps) -> FrameWriter``; third-party
@@ -37,9 +38,9 @@ def register_exporter(name: str):
     return lambda make: EXPORTERS.register(name, make)
 
 
-def _atomic_meshio(path: Path, mesh: meshio.Mesh, file_format: str) -> None:
+def _atomic_meshio(path: Path, mesh: meshio.Mesh, file_format: str, **options) -> None:
     with atomic_path(path) as tmp:
-        meshio.write(tmp, mesh, file_format=file_format)
+        meshio.write(tmp, mesh, file_format=file_format, **options)
 
 
 def write_vtu(path, mesh: Mesh, positions: np.ndarray, point_data: dict) -> None:
@@ -112,7 +113,8 @@ class XdmfSeries(FrameWriter):
 
 
 class NumberedSeries(FrameWriter):
-    """``<out>/<fmt>/frame_0000.<fmt>`` … (``obj`` or ``ply``)."""
+    """``<out>/<fmt>/frame_0000.<fmt>`` … (``obj``, ``ply``, or binary ``stl``: positions only,
+    the format has no point data)."""
 
     def __init__(self, out_dir, mesh, static_fields=None, file_format="ply"):
         super().__init__(out_dir, mesh, static_fields)
@@ -127,8 +129,10 @@ class NumberedSeries(FrameWriter):
                 else:
                     data[key] = value
         faces = self.mesh.faces.astype(np.int32)
-        m = meshio.Mesh(np.asarray(positions, dtype=float), [("triangle", faces)], point_data=data)
-        _atomic_meshio(self.out / self.format / f"frame_{self.count:04d}.{self.format}", m, self.format)
+        m = meshio.Mesh(np.asarray(positions, dtype=float), [("triangle", faces)],
+                        point_data=data if self.format != "stl" else {})
+        _atomic_meshio(self.out / self.format / f"frame_{self.count:04d}.{self.format}", m, self.format,
+                       **({"binary": True} if self.format == "stl" else {}))
         self.count += 1
 
 
@@ -160,7 +164,7 @@ class GifAnimation(FrameWriter):
             ax = fig.add_subplot(projection="3d")
             draw_surface(ax, x.astype(float), self.mesh.faces, np.linalg.norm(x - self.mesh.vertices, axis=1), 0.0, top,
                          cmap="YlOrRd", limits=limits)
-            ax.set_title(f"frame {k}: |u| 0–{top:.1f} mm", fontsize=8)
+            ax.set_title(f"frame {k}: |u| 0–{top:.3g} {self.mesh.units}", fontsize=8)
             fig.canvas.draw()
             images.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3]))
             plt.close(fig)
@@ -173,12 +177,13 @@ register_exporter("pvd")(lambda out, mesh, fields, fps: PvdSeries(out, mesh, fie
 register_exporter("xdmf")(lambda out, mesh, fields, fps: XdmfSeries(out, mesh, fields))
 register_exporter("obj")(lambda out, mesh, fields, fps: NumberedSeries(out, mesh, fields, "obj"))
 register_exporter("ply")(lambda out, mesh, fields, fps: NumberedSeries(out, mesh, fields, "ply"))
+register_exporter("stl")(lambda out, mesh, fields, fps: NumberedSeries(out, mesh, fields, "stl"))
 register_exporter("gif")(lambda out, mesh, fields, fps: GifAnimation(out, mesh, fields, fps))
 
 
-#: bytes written per vertex and frame (measured on phantom:4000: pvd 94, xdmf 159, obj 90, ply 98),
+#: bytes written per vertex and frame (measured on phantom:4000: pvd 94, xdmf 159, obj 90, ply 98, stl 100),
 #: and per frame for the gif (about 21 kB at 320 x 320 pixels)
-BYTES_PER_VERTEX_FRAME = {"pvd": 100, "xdmf": 160, "obj": 95, "ply": 100}
+BYTES_PER_VERTEX_FRAME = {"pvd": 100, "xdmf": 160, "obj": 95, "ply": 100, "stl": 100}
 GIF_BYTES_PER_FRAME = 25_000
 #: ``deform`` refuses a run whose files would exceed this (unless ``--force``)
 OUTPUT_BUDGET_BYTES = 2 * 2**30
@@ -203,37 +208,46 @@ def write_vertex_map(out_dir, vertex_map) -> Path:
 
 
 class InFileFrame:
-    """A writer that writes back in the mesh file's own patient frame (``mesh.orientation``,
-    e.g. LPS): lungbench works in RAS, so the rest mesh and every frame are converted back."""
+    """A writer that writes back in the mesh file's own patient frame and units
+    (``mesh.orientation``, e.g. LPS; ``mesh.units``, e.g. m): lungbench works in RAS millimetres,
+    so the rest mesh and every frame are converted back (the displacement with them)."""
 
-    def __init__(self, writer: FrameWriter, code: str):
-        self.writer, self.code = writer, code
+    def __init__(self, writer: FrameWriter, mesh: Mesh):
+        self.writer, self.code, self.scale = writer, mesh.orientation, MM_PER_UNIT[mesh.units]
 
     def set_fields(self, fields: dict) -> None:
         self.writer.set_fields(fields)
 
     def add(self, time_s: float, positions: np.ndarray) -> None:
-        self.writer.add(time_s, from_ras(positions, self.code))
+        self.writer.add(time_s, from_ras(positions, self.code) / self.scale)
 
     def close(self) -> None:
         self.writer.close()
 
 
+def in_file_frame(mesh: Mesh) -> bool:
+    """Whether ``mesh`` is already in its file's frame and units (RAS, mm)."""
+    return getattr(mesh, "orientation", "RAS") == "RAS" and getattr(mesh, "units", "mm") == "mm"
+
+
 def file_frame_mesh(mesh: Mesh) -> Mesh:
-    """``mesh`` in its file's frame (itself when that is RAS), faces still outward."""
-    code = getattr(mesh, "orientation", "RAS")
-    if code == "RAS":
+    """``mesh`` in its file's frame and units (itself when those are RAS and mm), faces still
+    outward."""
+    if in_file_frame(mesh):
         return mesh
-    return Mesh(from_ras(mesh.vertices, code), mesh.faces[:, ::-1] if is_mirror(code) else mesh.faces, name=mesh.name)
+    code = mesh.orientation
+    framed = Mesh(from_ras(mesh.vertices, code) / MM_PER_UNIT[mesh.units],
+                  mesh.faces[:, ::-1] if is_mirror(code) else mesh.faces, name=mesh.name)
+    framed.units = mesh.units  # its coordinates' units (the gif's colour bar says them)
+    return framed
 
 
 def writers(formats: str, out_dir, mesh: Mesh, static_fields: dict, fps: float = 10.0) -> list[FrameWriter]:
     """The writers for a comma-separated list of registered export formats."""
     chosen = check_formats(formats)
     valid = EXPORTERS.available()
-    code = getattr(mesh, "orientation", "RAS")
-    if code != "RAS":  # written back in the file's frame (--orientation)
-        return [InFileFrame(valid[f](out_dir, file_frame_mesh(mesh), static_fields, fps), code) for f in chosen]
+    if not in_file_frame(mesh):  # written back in the file's frame (--orientation) and units (--units)
+        return [InFileFrame(valid[f](out_dir, file_frame_mesh(mesh), static_fields, fps), mesh) for f in chosen]
     return [valid[f](out_dir, mesh, static_fields, fps) for f in chosen]
 
 

@@ -43,7 +43,7 @@ def damage(mesh: Mesh, magnitude: np.ndarray, flipped: int, min_quality: float) 
     """Why a deformed surface is not sound ("" when it is): see the module docstring."""
     reasons = []
     if flipped:
-        reasons.append(f"{flipped} flipped triangles")
+        reasons.append(f"{flipped} flipped triangle{'s' if flipped != 1 else ''}")
     rest = _REST_QUALITY.get(mesh)
     if rest is None:
         rest = _REST_QUALITY[mesh] = float(geometry.triangle_quality(mesh.vertices, mesh.faces).min())
