@@ -79,6 +79,17 @@ def test_a_config_mesh_that_cannot_load_is_refused_before_any_study_runs(tmp_pat
     notes.write_text("not a mesh")
     truncated = tmp_path / "lung.ply"
     truncated.write_bytes(b"")
+    import meshio
+
+    from lungbench.geometry.phantom import lung_phantom
+
+    m = lung_phantom(255)
+    whole = tmp_path / "whole.ply"
+    meshio.write(whole, meshio.Mesh(m.vertices, [("triangle", m.faces.astype("int32"))]), binary=True)
+    cut = tmp_path / "cut.ply"  # its start is fine: broken inside
+    cut.write_bytes(whole.read_bytes()[:-700])
+    open_mesh = tmp_path / "open.ply"
+    meshio.write(open_mesh, meshio.Mesh(m.vertices, [("triangle", m.faces[1:].astype("int32"))]), binary=True)
     for setting, words in [('stiffness.mesh="nope.stl"', "config stiffness.mesh: nope.stl: no such file"),
                            ('accuracy.meshes=["anatomical:255", "phantom:10"]',
                             "config accuracy.meshes: phantom size 10 is out of range"),
@@ -88,7 +99,9 @@ def test_a_config_mesh_that_cannot_load_is_refused_before_any_study_runs(tmp_pat
                             "config convergence.resolution_sizes: phantom size 10 is out of range"),
                            ('scaling.sizes=[255, "4k"]', "sizes must be a list of ints, got str '4k'"),
                            (f'stiffness.mesh="{notes}"', "cannot read .txt files"),
-                           (f'stiffness.mesh="{truncated}"', "cannot read it as a mesh (the file is empty")]:
+                           (f'stiffness.mesh="{truncated}"', "cannot read it as a mesh (the file is empty"),
+                           (f'physiology.mesh="{cut}"', "is it complete"),
+                           (f'physiology.mesh="{open_mesh}"', "config physiology.mesh: ")]:
         p = subprocess.run([sys.executable, "-m", "lungbench", "bench", "--smoke", "--set", setting, "--out", str(out)],
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 2 and words in p.stderr, p.stderr

@@ -122,14 +122,20 @@ def config_meshes(cfg, where: str = ""):
 
 
 def check_config_meshes(study: str, cfg: dict) -> None:
-    """Refuse the study's config if a mesh it names cannot load (no mesh is built). A size of a
-    ladder is checked for its range only: one too big for this machine's memory is that run's
-    refusal (a row saying so), not the whole bench's, and a run's ``max_vertices`` may skip it."""
-    from lungbench.geometry.loading import check_reference
+    """Refuse the study's config if a mesh it names cannot load. Generated meshes are not built
+    (their reference is checked); a mesh file is read and checked whole (a file broken inside,
+    open or self-intersecting is refused now, not when its study comes; the mesh stays in the
+    runs' cache). A size of a ladder is checked for its range only: one too big for this
+    machine's memory is that run's refusal (a row saying so), not the whole bench's, and a run's
+    ``max_vertices`` may skip it."""
+    from lungbench.geometry.loading import ANATOMICAL, PHANTOM, check_reference
+    from lungbench.harness.runner import cached_mesh
 
     for path, ref, is_ladder in config_meshes(cfg):
         try:
             check_reference(ref, memory=not is_ladder)
+            if not (PHANTOM.match(ref) or ANATOMICAL.match(ref) or ref.startswith("irregular:")):
+                cached_mesh(ref)
         except UserError as exc:
             raise ConfigError(f"config {study}.{path}: {exc}") from None  # from the TOML, --config or --set
 
