@@ -44,7 +44,7 @@ DEFAULTS = {
 BREATHS = ("tidal", "deep")
 MEASURED = ("ok", "degraded")  # a degraded run (a damaged surface) is measured, its status beside the values
 QUANTITY_TEXT = {
-    "diaphragm_excursion_mm": "diaphragm", "apex_motion_mm": "apex", "anterior_motion_mm": "anterior chest",
+    "diaphragm_excursion_mm": "diaphragm", "diaphragm_dome_mm": "diaphragm dome", "apex_motion_mm": "apex", "anterior_motion_mm": "anterior chest",
     "lower_third_cc_mm": "lower-third CC", "upper_third_cc_mm": "upper-third CC",
     "lower_upper_cc_ratio": "lower/upper CC", "mean_displacement_mm": "mean ‖u‖",
     "dependent_volume_change": "ΔV/V dependent", "nondependent_volume_change": "ΔV/V non-dependent",

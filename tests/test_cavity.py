@@ -149,7 +149,7 @@ def test_the_cavity_reference_breathes_in_the_published_ranges(phantom, ref):
     from lungbench.physiology.human_ranges import range_for
 
     mesh = phantom(ref)
-    checked = ("diaphragm_excursion_mm", "apex_motion_mm", "lower_upper_cc_ratio")
+    checked = ("diaphragm_excursion_mm", "diaphragm_dome_mm", "apex_motion_mm", "lower_upper_cc_ratio")
     inside = {}
     for loading in ("cavity", "traction"):
         fem = registry.create("fem", loading=loading)

@@ -21,8 +21,8 @@ def ball():
 def test_a_translation_down_by_10_mm(ball):
     u = np.tile([0.0, 0.0, -10.0], (ball.n_vertices, 1))
     (lung,) = bm.breathing_measures(ball, u)
-    for q in ("diaphragm_excursion_mm", "apex_motion_mm", "lower_third_cc_mm", "upper_third_cc_mm",
-              "mean_displacement_mm"):
+    for q in ("diaphragm_excursion_mm", "diaphragm_dome_mm", "apex_motion_mm", "lower_third_cc_mm",
+              "upper_third_cc_mm", "mean_displacement_mm"):
         assert lung[q] == pytest.approx(10.0, rel=1e-12), q
     assert lung["anterior_motion_mm"] == pytest.approx(0.0, abs=1e-12)
     assert lung["dependent_volume_change"] == pytest.approx(0.0, abs=1e-12)  # a translation gains no volume
@@ -35,6 +35,8 @@ def test_a_uniform_expansion_gives_the_analytic_values(ball):
     (lung,) = bm.breathing_measures(ball, u)
     # on a sphere the area is uniform in height (Archimedes): the cap n_z < -0.6 lies at mean depth 0.8 R
     assert lung["diaphragm_excursion_mm"] == pytest.approx(0.8 * eps * R, rel=0.01)
+    # its highest fifth by area, z from -0.68 R to -0.6 R: mean depth 0.64 R
+    assert lung["diaphragm_dome_mm"] == pytest.approx(0.64 * eps * R, rel=0.02)
     assert lung["anterior_motion_mm"] == pytest.approx(0.8 * eps * R, rel=0.01)
     assert lung["apex_motion_mm"] == pytest.approx(eps * R, rel=1e-3)  # every surface point moves eps R
     # the ball's lowest third, |z| from R/3 to R: volume-weighted mean |z| = 4R/7

@@ -143,3 +143,25 @@ def test_only_into_a_full_bench_keeps_the_other_timings_and_says_where_they_came
     assert meta["other_studies_from"] == "git abc123, started 2026-01-01 00:00:00 UTC"
     run_bench(tmp_path, smoke=True, only="paper_claims")  # a second --only: still the first full run
     assert json.loads((tmp_path / "metadata.json").read_text())["other_studies_from"] == meta["other_studies_from"]
+
+
+def test_each_study_names_the_run_that_made_its_rows_across_only_runs(tmp_path):
+    """An older record of an --only run (shot_solve at git def456 over a full bench at abc123),
+    then --only paper_claims: studies_from gives each study its run, and the report shows it."""
+    import json
+
+    from lungbench.core.files import write_json
+    from lungbench.harness.bench import run_bench
+
+    write_json(tmp_path / "metadata.json", {"git_sha": "def456", "started": "2026-02-02 00:00:00 UTC",
+                                            "only": "shot_solve",
+                                            "other_studies_from": "git abc123, started 2026-01-01 00:00:00 UTC"})
+    write_json(tmp_path / "timings.json", {"meshes": 61.0, "shot_solve": 75.0})
+    run_bench(tmp_path, smoke=True, only="paper_claims")
+    meta = json.loads((tmp_path / "metadata.json").read_text())
+    made = meta["studies_from"]
+    assert made["shot_solve"] == "git def456, started 2026-02-02 00:00:00 UTC"
+    assert made["meshes"] == "git abc123, started 2026-01-01 00:00:00 UTC"
+    assert made["paper_claims"] == f"git {meta['git_sha']}, started {meta['started']}"
+    report = (tmp_path / "REPORT.md").read_text()
+    assert "shot_solve: git def456, started 2026-02-02 00:00:00 UTC" in report

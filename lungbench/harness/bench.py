@@ -164,6 +164,8 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
                                       or f"git {earlier[0].get('git_sha', '?')}, started {earlier[0].get('started', '?')}")
     if gpu:
         meta.update(gpu=gpu_name(), gpu_run=True)
+    else:
+        meta["studies_from"] = studies_from(earlier, modules, f"git {meta.get('git_sha', '?')}, started {meta['started']}")
     if user_config:
         meta["user_config"] = ", ".join(f"{n}.{k}" for n, t in sorted(user_config.items()) for k in sorted(t))
     write_json(out / "metadata.json", meta)
@@ -217,6 +219,22 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
     if gpu and (parent / "metadata.json").exists():
         report = write_report(parent)  # the main report gains its GPU section
     return BenchResult(report, runs, reused)
+
+
+def studies_from(earlier: tuple[dict, dict] | None, modules, this_run: str) -> dict[str, str]:
+    """Which run made each study's rows: this run's studies, and for an ``--only`` run into an
+    earlier bench's folder the earlier record's (older records, without ``studies_from``: their
+    ``only`` studies from that run, the rest from its ``other_studies_from``)."""
+    made = {}
+    if earlier is not None:
+        meta = earlier[0]
+        made = dict(meta.get("studies_from") or {})
+        if not made:
+            that_run = f"git {meta.get('git_sha', '?')}, started {meta.get('started', '?')}"
+            only = {n.strip() for n in str(meta.get("only", "")).split(",") if n.strip()}
+            made = {n: that_run if not only or n in only else meta.get("other_studies_from", "?")
+                    for n in studies.names()}
+    return {**made, **{n: this_run for n in modules}}
 
 
 def _earlier_run(out: Path) -> tuple[dict, dict] | None:

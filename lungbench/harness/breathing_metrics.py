@@ -4,8 +4,12 @@ Everything here is read from positions, as the other metrics are (a method never
 itself). Per lung (mesh component), in the patient frame (``up`` = superior, ``anterior``;
 RAS by default: +z and +y), with ``gravity`` the posture's direction of gravity:
 
-* ``diaphragm_excursion_mm`` — the descent of the diaphragmatic dome: the area-weighted mean of
-  ``−u·up`` over the faces whose rest outward normal points down (``n·up < −0.6``);
+* ``diaphragm_excursion_mm`` — the descent of the diaphragmatic surface: the area-weighted mean
+  of ``−u·up`` over the faces whose rest outward normal points down (``n·up < −0.6``);
+* ``diaphragm_dome_mm`` — the descent of the dome's crown: the same mean over the highest fifth
+  (by area) of those faces. M-mode ultrasound (Boussuges 2009) reads the excursion at one point
+  of the dome, not the surface's mean: a method whose descent peaks at the dome and tapers to
+  the costophrenic edge scores higher here than on the mean;
 * ``apex_motion_mm`` — mean ``|u|`` over the vertices in the top 10 % of the lung's height;
 * ``anterior_motion_mm`` — the area-weighted mean of ``u·anterior`` over the faces facing
   forward (``n·anterior > 0.6``): the anterior costal surface that follows the chest wall;
@@ -42,7 +46,8 @@ UP = np.array([0.0, 0.0, 1.0])  # RAS: superior
 ANTERIOR = np.array([0.0, 1.0, 0.0])  # RAS: anterior
 FACING = 0.6  # |cos| of the angle between a face normal and the axis it faces along
 APEX_FRACTION = 0.10  # the top of the lung's height taken as its apex
-SURFACE_QUANTITIES = ("diaphragm_excursion_mm", "apex_motion_mm", "anterior_motion_mm")
+DOME_FRACTION = 0.20  # the highest part of the diaphragmatic surface (by area) taken as the dome's crown
+SURFACE_QUANTITIES = ("diaphragm_excursion_mm", "diaphragm_dome_mm", "apex_motion_mm", "anterior_motion_mm")
 VOLUME_QUANTITIES = ("lower_third_cc_mm", "upper_third_cc_mm", "lower_upper_cc_ratio", "mean_displacement_mm",
                      "dependent_volume_change", "nondependent_volume_change", "dependent_ventilation_ratio")
 QUANTITIES = SURFACE_QUANTITIES + VOLUME_QUANTITIES
@@ -66,6 +71,7 @@ def surface_measures(mesh: Mesh, u: np.ndarray, up=UP, anterior=ANTERIOR) -> lis
     normals = mesh.face_area_vectors / np.maximum(mesh.face_areas, 1e-300)[:, None]
     face_u = u[mesh.faces].mean(axis=1)
     face_lung = mesh.components[mesh.faces[:, 0]]
+    face_height = mesh.vertices[mesh.faces].mean(axis=1) @ up
     out = []
     for c in range(mesh.n_components):
         lung = face_lung == c
@@ -74,12 +80,23 @@ def surface_measures(mesh: Mesh, u: np.ndarray, up=UP, anterior=ANTERIOR) -> lis
         idx = np.flatnonzero(mesh.components == c)
         h = _heights(mesh.vertices[idx], mesh.vertices[idx], up)
         apex = idx[h >= 1.0 - APEX_FRACTION]
+        crown = _highest_by_area(np.flatnonzero(diaphragm), face_height, mesh.face_areas, DOME_FRACTION)
         out.append({
             "diaphragm_excursion_mm": _weighted(-(face_u[diaphragm] @ up), mesh.face_areas[diaphragm]),
+            "diaphragm_dome_mm": _weighted(-(face_u[crown] @ up), mesh.face_areas[crown]),
             "apex_motion_mm": float(np.linalg.norm(u[apex], axis=1).mean()),
             "anterior_motion_mm": _weighted(face_u[front] @ anterior, mesh.face_areas[front]),
         })
     return out
+
+
+def _highest_by_area(faces: np.ndarray, height: np.ndarray, area: np.ndarray, fraction: float) -> np.ndarray:
+    """The highest of ``faces`` holding ``fraction`` of their area (at least the highest one)."""
+    if len(faces) == 0:
+        return faces
+    order = faces[np.argsort(-height[faces], kind="stable")]
+    covered = np.cumsum(area[order])
+    return order[: int(np.searchsorted(covered, fraction * covered[-1])) + 1]
 
 
 def _weighted(values: np.ndarray, weights: np.ndarray) -> float:

@@ -104,7 +104,7 @@ def write_report(folder: Path) -> Path:
     parts += [
         "| run metadata | |",
         "|---|---|",
-        *(f"| {k} | {v} |" for k, v in meta.items()),
+        *(f"| {k} | {_by_run(v) if isinstance(v, dict) else v} |" for k, v in meta.items()),
         "",
     ]
     wall = {k: v for k, v in timings.items() if isinstance(v, (int, float))}
@@ -184,6 +184,14 @@ def _study_meta(folder: Path, name: str, meta: dict, problems: list[str], root: 
     cards, can sit side by side and each is named), else the folder's."""
     own = folder / name / "metadata.json"
     return _read_json(own, problems, root) if own.exists() else meta
+
+
+def _by_run(made: dict) -> str:
+    """``studies_from`` as one cell: the studies of each run, then the run."""
+    runs: dict[str, list[str]] = {}
+    for study, run in made.items():
+        runs.setdefault(str(run), []).append(str(study))
+    return "; ".join(f"{', '.join(names)}: {run}" for run, names in runs.items())
 
 
 def _gpu_sections(folder: Path, figures: Path, meta: dict, problems: list[str],
