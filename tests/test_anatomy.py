@@ -311,6 +311,18 @@ def test_exports_write_back_in_the_file_units_and_frame(tmp_path):
     assert np.allclose(frame.point_data["displacement_x"], -0.001) and np.allclose(frame.point_data["displacement_z"], 0.003)
 
 
+def test_a_file_in_another_frame_keeps_its_vertex_map(tmp_path):
+    """A file with an unused vertex, read with --orientation LPS: the map from the file's
+    vertices to the mesh's survives the change of frame (deform writes it as vertex_map.csv)."""
+    m = lung_phantom(300)
+    V = np.vstack([from_ras(m.vertices, "LPS"), [[0.0, 0.0, 0.0]]])  # the last vertex is in no face
+    path = tmp_path / "unused.ply"
+    meshio.write(path, meshio.Mesh(V, [("triangle", m.faces)]))
+    for code in ("RAS", "LPS"):
+        vm = load_mesh(str(path), orientation=code).input_vertex_map
+        assert vm is not None and vm[-1] == -1 and np.array_equal(vm[:-1], np.arange(300)), code
+
+
 def test_mesh_info_prints_frame_side_and_hilum(capsys, tmp_path):
     from lungbench.cli.main import main
 

@@ -272,6 +272,9 @@ def test_units_that_make_no_lung_are_refused_even_when_given(tmp_path, capsys):
     assert _snapshot(out) == before
     assert main(["deform", "--mesh", path, "--units", "cm", "--method", "southwell", "--out", str(out)]) == 2
     assert "looks like it is in mm" in capsys.readouterr().err
+    smaller = _write(tmp_path / "lung_700ml.obj", m.vertices * (0.7e6 / m.volume) ** (1 / 3), m.faces)
+    _one_line_exit_2(capsys, ["deform", "--mesh", smaller, "--units", "cm", "--method", "southwell",
+                              "--out", str(out)], "looks like it is in mm")  # 700 L read in cm
     small = _write(tmp_path / "small.obj", m.vertices / 8.0, m.faces)  # 1/512 of the volume: a few mL
     assert main(["deform", "--mesh", small, "--units", "mm", "--method", "southwell", "--param", "solver=cg",
                  "--schedule-param", "tidal_ml=0.5", "--out", str(tmp_path / "small")]) == 0

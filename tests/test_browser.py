@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from lungbench.cli.main import main
+from lungbench.core.errors import UserError
 from lungbench.harness import browser, html_report, viewer
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -63,6 +64,22 @@ def test_view_data_round_trip(deform_dirs):
             np.testing.assert_allclose(shown, stored, atol=1e-3)  # mm, float32 of ~100 mm coordinates
     peak = int(np.argmax(data["target_volume_ml"]))
     assert sw["s"][peak] == pytest.approx(1.0)  # w is the displacement at the peak
+
+
+def test_view_data_says_the_outputs_units_and_refuses_a_mix(deform_dirs, tmp_path):
+    """A deform output read with --units m is in metres (run.json says so): the page's scale
+    says m; outputs in different units are not shown together."""
+    import json
+    import shutil
+
+    assert viewer.deform_dir_data(deform_dirs)["unit"] == "mm"
+    metres = tmp_path / "in_m"
+    shutil.copytree(deform_dirs[0], metres)
+    run = json.loads((metres / "run.json").read_text())
+    (metres / "run.json").write_text(json.dumps({**run, "units": "m"}))
+    assert viewer.deform_dir_data([metres])["unit"] == "m"
+    with pytest.raises(UserError, match="different units"):
+        viewer.deform_dir_data([deform_dirs[0], metres])
 
 
 def test_view_cli_errors(tmp_path, capsys):

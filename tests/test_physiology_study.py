@@ -21,8 +21,8 @@ def ball():
 def test_a_translation_down_by_10_mm(ball):
     u = np.tile([0.0, 0.0, -10.0], (ball.n_vertices, 1))
     (lung,) = bm.breathing_measures(ball, u)
-    for q in ("diaphragm_excursion_mm", "diaphragm_dome_mm", "apex_motion_mm", "lower_third_cc_mm",
-              "upper_third_cc_mm", "mean_displacement_mm"):
+    for q in ("diaphragm_excursion_mm", "apex_motion_mm", "lower_third_cc_mm", "upper_third_cc_mm",
+              "mean_displacement_mm"):
         assert lung[q] == pytest.approx(10.0, rel=1e-12), q
     assert lung["anterior_motion_mm"] == pytest.approx(0.0, abs=1e-12)
     assert lung["dependent_volume_change"] == pytest.approx(0.0, abs=1e-12)  # a translation gains no volume
@@ -35,8 +35,7 @@ def test_a_uniform_expansion_gives_the_analytic_values(ball):
     (lung,) = bm.breathing_measures(ball, u)
     # on a sphere the area is uniform in height (Archimedes): the cap n_z < -0.6 lies at mean depth 0.8 R
     assert lung["diaphragm_excursion_mm"] == pytest.approx(0.8 * eps * R, rel=0.01)
-    # its highest fifth by area, z from -0.68 R to -0.6 R: mean depth 0.64 R
-    assert lung["diaphragm_dome_mm"] == pytest.approx(0.64 * eps * R, rel=0.02)
+    assert math.isnan(lung["diaphragm_dome_mm"])  # a ball's base is convex: no dome (its highest band is a rim)
     assert lung["anterior_motion_mm"] == pytest.approx(0.8 * eps * R, rel=0.01)
     assert lung["apex_motion_mm"] == pytest.approx(eps * R, rel=1e-3)  # every surface point moves eps R
     # the ball's lowest third, |z| from R/3 to R: volume-weighted mean |z| = 4R/7
@@ -46,6 +45,32 @@ def test_a_uniform_expansion_gives_the_analytic_values(ball):
     # a linear field is harmonic and P1 holds it exactly: every tetrahedron gains (1+eps)^3 - 1
     assert lung["dependent_volume_change"] == pytest.approx((1 + eps) ** 3 - 1, rel=1e-9)
     assert lung["dependent_ventilation_ratio"] == pytest.approx(1.0, rel=1e-9)
+
+
+def test_the_dome_crown_of_a_concave_base(ball):
+    """A ball whose base is pushed in (a dimple: z -> z + d (1 - ρ²/a²) below, ρ < a): the base is
+    a dome, its crown is the top of the dimple, and a field descending as the height above the
+    lowest point reads, at the crown, the crown's own mean height (the known answer)."""
+    d, a = 0.5 * R, 0.6 * R
+    x = ball.vertices - CENTRE
+    rho2 = x[:, 0] ** 2 + x[:, 1] ** 2
+    lift = np.where((x[:, 2] < 0) & (rho2 < a * a), d * (1 - rho2 / (a * a)), 0.0)
+    V = x + np.c_[np.zeros((len(x), 2)), lift]
+    dimpled = Mesh(V + CENTRE, ball.faces, name="dimpled")
+    (translated,) = bm.surface_measures(dimpled, np.tile([0.0, 0.0, -7.0], (dimpled.n_vertices, 1)))
+    assert translated["diaphragm_dome_mm"] == pytest.approx(7.0, rel=1e-12)
+    k = 0.01  # u_z = -k (z - z_min): descent grows with height
+    z = V[:, 2]
+    u = np.c_[np.zeros((len(z), 2)), -k * (z - z.min())]
+    (lung,) = bm.surface_measures(dimpled, u)
+    normals = dimpled.face_area_vectors / dimpled.face_areas[:, None]
+    base = np.flatnonzero(normals[:, 2] < -bm.FACING)
+    height = V[dimpled.faces].mean(axis=1)[:, 2]
+    crown = bm._highest_by_area(base, height, dimpled.face_areas, bm.DOME_FRACTION)
+    crown_height = np.average(height[crown], weights=dimpled.face_areas[crown])
+    assert crown_height > np.average(height[base], weights=dimpled.face_areas[base])  # the dimple's top
+    assert lung["diaphragm_dome_mm"] == pytest.approx(k * (crown_height - z.min()), rel=1e-9)
+    assert lung["diaphragm_dome_mm"] > lung["diaphragm_excursion_mm"]
 
 
 def test_the_harmonic_extension_reproduces_a_linear_field_inside(ball):

@@ -101,7 +101,7 @@ def test_a_config_mesh_that_cannot_load_is_refused_before_any_study_runs(tmp_pat
                            (f'stiffness.mesh="{notes}"', "cannot read .txt files"),
                            (f'stiffness.mesh="{truncated}"', "cannot read it as a mesh (the file is empty"),
                            (f'physiology.mesh="{cut}"', "is it complete"),
-                           (f'physiology.mesh="{open_mesh}"', "config physiology.mesh: ")]:
+                           (f'physiology.mesh="{open_mesh}"', "config physiology.mesh: open.ply: the surface is open")]:
         p = subprocess.run([sys.executable, "-m", "lungbench", "bench", "--smoke", "--set", setting, "--out", str(out)],
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 2 and words in p.stderr, p.stderr
@@ -165,3 +165,4 @@ def test_each_study_names_the_run_that_made_its_rows_across_only_runs(tmp_path):
     assert made["paper_claims"] == f"git {meta['git_sha']}, started {meta['started']}"
     report = (tmp_path / "REPORT.md").read_text()
     assert "shot_solve: git def456, started 2026-02-02 00:00:00 UTC" in report
+    assert "shot_solve: git def456" in meta["other_studies_from"] and "git abc123" in meta["other_studies_from"]

@@ -61,3 +61,25 @@ def test_sweep_user_errors_exit_2(tmp_path):
     p = subprocess.run([sys.executable, "-m", "lungbench", "sweep", "--mesh", "phantom:255", "--method", "southwell[nope=1]",
                         "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "nope" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_sweep_refuses_a_file_whose_units_are_wrong_before_any_run(tmp_path):
+    """A lung file in metres without --units (as deform refuses it), and a millimetre file read
+    with --units m: one line naming the file, exit 2, nothing run; --units m runs the metre file."""
+    import meshio
+
+    from lungbench.geometry.phantom import lung_phantom
+
+    m = lung_phantom(255)
+    metres, millimetres = tmp_path / "lung_m.obj", tmp_path / "lung_mm.obj"
+    meshio.write(metres, meshio.Mesh(m.vertices / 1000.0, [("triangle", m.faces)]))
+    meshio.write(millimetres, meshio.Mesh(m.vertices, [("triangle", m.faces)]))
+    for mesh, units, words in ((metres, [], "pass --units"), (millimetres, ["--units", "m"], "looks like it is in mm")):
+        out = tmp_path / f"o_{mesh.stem}"
+        p = subprocess.run([sys.executable, "-m", "lungbench", "sweep", "--mesh", str(mesh), *units, "--method",
+                            "southwell[solver=cg]", "--out", str(out)], capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2 and str(mesh) in p.stderr and words in p.stderr, p.stderr
+        assert len(p.stderr.strip().splitlines()) == 1 and not out.exists()
+    p = subprocess.run([sys.executable, "-m", "lungbench", "sweep", "--mesh", str(metres), "--units", "m", "--method",
+                        "southwell[solver=cg]", "--out", str(tmp_path / "ok")], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr

@@ -509,7 +509,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", action="append", default=None, help="a scenario (repeatable; default upright)")
     s.add_argument("--schedule", action="append", default=None, metavar="GRID",
                    help="a schedule with a parameter grid, e.g. 'sine[cycles=1]' (repeatable; default ramp)")
-    s.add_argument("--units", default="mm", choices=["mm", "cm", "m"], help="units of the mesh files' coordinates")
+    s.add_argument("--units", default=None, choices=["mm", "cm", "m"],
+                   help="units of the mesh files' coordinates (default mm; a lung volume implausible in mm is "
+                        "refused unless --units is given)")
     s.add_argument("--prepare-repeats", type=int, default=3, help="time prepare this many times, keep the median (default 3)")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--reuse-failed", action="store_true", help="reuse cached runs that failed or crashed")

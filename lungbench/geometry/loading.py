@@ -65,8 +65,11 @@ def load_mesh(ref: str, units: str = "mm", orientation: str = INTERNAL, side: st
     mesh = _load_reference(ref, units)
     if code != INTERNAL:
         F = mesh.faces[:, ::-1] if is_mirror(code) else mesh.faces
+        vertex_map = getattr(mesh, "input_vertex_map", None)
         mesh = Mesh(to_ras(mesh.vertices, code), F, name=mesh.name)
         mesh.orientation = code
+        if vertex_map is not None:
+            mesh.input_vertex_map = vertex_map
     if not generated and units != "mm":
         mesh.units = units  # exports write back in the file's units
     if side is not None:
@@ -199,15 +202,17 @@ def _broken_header(p: Path) -> str:
 MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 #: a lung's plausible volume range, mL (a neonate's lung to beyond a large adult's TLC)
 PLAUSIBLE_LUNG_ML = (50.0, 10_000.0)
-#: with explicit ``--units`` a volume this far outside the plausible range (either way) is no
-#: lung of any size (a small animal's lung is only noted): the units are wrong
-ABSURD_FACTOR = 100.0
+#: with explicit ``--units`` a volume this far below the plausible range, or this far above it,
+#: is no lung (a small animal's lung, a few mL, is only noted): the units are wrong. A mm file
+#: read as cm is 1000x too big, so the upper factor is tight
+ABSURD_FACTOR = (100.0, 5.0)
 
 
 def check_units(mesh: Mesh, units: str | None) -> None:
     """Refuse a mesh whose lung volumes are implausible in millimetres when ``units`` was not
     given (``None``); with explicit ``--units`` refuse only a volume :data:`ABSURD_FACTOR`
-    outside the plausible range (the caller notes a merely implausible one, :func:`volume_note`)."""
+    below or above the plausible range (the caller notes a merely implausible one,
+    :func:`volume_note`)."""
     if units is None:
         problem = volume_note(mesh, "mm")
         if problem:
@@ -216,7 +221,7 @@ def check_units(mesh: Mesh, units: str | None) -> None:
         return
     lo, hi = PLAUSIBLE_LUNG_ML
     for v in _lung_volumes_ml(mesh):
-        if not lo / ABSURD_FACTOR <= v <= hi * ABSURD_FACTOR:
+        if not lo / ABSURD_FACTOR[0] <= v <= hi * ABSURD_FACTOR[1]:
             right = [u for u, mm in MM_PER_UNIT.items()
                      if lo <= v * (mm / MM_PER_UNIT[units]) ** 3 <= hi]
             hint = f"the file looks like it is in {' or '.join(right)}" if right else "check the file's scale"

@@ -19,7 +19,7 @@ from tqdm import tqdm
 from lungbench.core.errors import ConfigError, UserError
 from lungbench.core.files import write_json
 from lungbench.harness import studies
-from lungbench.harness.report import write_report
+from lungbench.harness.report import by_run, write_report
 from lungbench.harness.runner import session
 from lungbench.harness.steps import cached_study
 from lungbench.harness.studies import experiment, gpu_experiments, load_config
@@ -131,11 +131,14 @@ def check_config_meshes(study: str, cfg: dict) -> None:
     from lungbench.geometry.loading import ANATOMICAL, PHANTOM, check_reference
     from lungbench.harness.runner import cached_mesh
 
+    # a study reading mesh files in other units or another frame names them beside its mesh keys
+    # (physiology's units / orientation); the check reads the file as the study will, once
+    units, orientation = str(cfg.get("units", "mm")), str(cfg.get("orientation", "RAS"))
     for path, ref, is_ladder in config_meshes(cfg):
         try:
             check_reference(ref, memory=not is_ladder)
             if not (PHANTOM.match(ref) or ANATOMICAL.match(ref) or ref.startswith("irregular:")):
-                cached_mesh(ref)
+                cached_mesh(ref, units, orientation)
         except UserError as exc:
             raise ConfigError(f"config {study}.{path}: {exc}") from None  # from the TOML, --config or --set
 
@@ -158,14 +161,16 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
     out.mkdir(parents=True, exist_ok=True)
     meta = {**metadata(), "smoke": smoke, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     earlier = _earlier_run(out) if only else None
+    made = studies_from(earlier, modules, f"git {meta.get('git_sha', '?')}, started {meta['started']}")
     if earlier is not None:  # --only into a folder of a whole bench: the other studies' rows stay
         meta["only"] = ", ".join(modules)
-        meta["other_studies_from"] = (earlier[0].get("other_studies_from")  # an --only run before this one
-                                      or f"git {earlier[0].get('git_sha', '?')}, started {earlier[0].get('started', '?')}")
+        others = {n: run for n, run in made.items() if n not in modules}
+        meta["other_studies_from"] = (next(iter(others.values())) if len(set(others.values())) == 1
+                                      else by_run(others))
     if gpu:
         meta.update(gpu=gpu_name(), gpu_run=True)
     else:
-        meta["studies_from"] = studies_from(earlier, modules, f"git {meta.get('git_sha', '?')}, started {meta['started']}")
+        meta["studies_from"] = made
     if user_config:
         meta["user_config"] = ", ".join(f"{n}.{k}" for n, t in sorted(user_config.items()) for k in sorted(t))
     write_json(out / "metadata.json", meta)

@@ -9,7 +9,9 @@ RAS by default: +z and +y), with ``gravity`` the posture's direction of gravity:
 * ``diaphragm_dome_mm`` — the descent of the dome's crown: the same mean over the highest fifth
   (by area) of those faces. M-mode ultrasound (Boussuges 2009) reads the excursion at one point
   of the dome, not the surface's mean: a method whose descent peaks at the dome and tapers to
-  the costophrenic edge scores higher here than on the mean;
+  the costophrenic edge scores higher here than on the mean. NaN where the base is no dome
+  (convex, like an egg's: its highest down-facing faces are the rim, further from the base's
+  centre in the horizontal plane than the base's faces are on average);
 * ``apex_motion_mm`` — mean ``|u|`` over the vertices in the top 10 % of the lung's height;
 * ``anterior_motion_mm`` — the area-weighted mean of ``u·anterior`` over the faces facing
   forward (``n·anterior > 0.6``): the anterior costal surface that follows the chest wall;
@@ -71,7 +73,8 @@ def surface_measures(mesh: Mesh, u: np.ndarray, up=UP, anterior=ANTERIOR) -> lis
     normals = mesh.face_area_vectors / np.maximum(mesh.face_areas, 1e-300)[:, None]
     face_u = u[mesh.faces].mean(axis=1)
     face_lung = mesh.components[mesh.faces[:, 0]]
-    face_height = mesh.vertices[mesh.faces].mean(axis=1) @ up
+    face_centre = mesh.vertices[mesh.faces].mean(axis=1)
+    face_height = face_centre @ up
     out = []
     for c in range(mesh.n_components):
         lung = face_lung == c
@@ -80,7 +83,7 @@ def surface_measures(mesh: Mesh, u: np.ndarray, up=UP, anterior=ANTERIOR) -> lis
         idx = np.flatnonzero(mesh.components == c)
         h = _heights(mesh.vertices[idx], mesh.vertices[idx], up)
         apex = idx[h >= 1.0 - APEX_FRACTION]
-        crown = _highest_by_area(np.flatnonzero(diaphragm), face_height, mesh.face_areas, DOME_FRACTION)
+        crown = _dome_crown(np.flatnonzero(diaphragm), face_centre, face_height, mesh.face_areas, up)
         out.append({
             "diaphragm_excursion_mm": _weighted(-(face_u[diaphragm] @ up), mesh.face_areas[diaphragm]),
             "diaphragm_dome_mm": _weighted(-(face_u[crown] @ up), mesh.face_areas[crown]),
@@ -88,6 +91,21 @@ def surface_measures(mesh: Mesh, u: np.ndarray, up=UP, anterior=ANTERIOR) -> lis
             "anterior_motion_mm": _weighted(face_u[front] @ anterior, mesh.face_areas[front]),
         })
     return out
+
+
+def _dome_crown(base: np.ndarray, centre: np.ndarray, height: np.ndarray, area: np.ndarray, up) -> np.ndarray:
+    """The crown of the diaphragmatic dome among the ``base`` faces: the highest
+    :data:`DOME_FRACTION` of their area; none when the base is convex (that band is its rim)."""
+    crown = _highest_by_area(base, height, area, DOME_FRACTION)
+    if len(crown) == 0:
+        return crown
+    middle = np.average(centre[base], axis=0, weights=area[base])
+    flat = centre - middle
+    flat -= np.outer(flat @ up, up)  # horizontal offsets from the base's centre
+    radius = np.linalg.norm(flat, axis=1)
+    if np.average(radius[crown], weights=area[crown]) > np.average(radius[base], weights=area[base]):
+        return crown[:0]
+    return crown
 
 
 def _highest_by_area(faces: np.ndarray, height: np.ndarray, area: np.ndarray, fraction: float) -> np.ndarray:

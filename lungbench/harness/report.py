@@ -104,7 +104,7 @@ def write_report(folder: Path) -> Path:
     parts += [
         "| run metadata | |",
         "|---|---|",
-        *(f"| {k} | {_by_run(v) if isinstance(v, dict) else v} |" for k, v in meta.items()),
+        *(f"| {k} | {by_run(v) if isinstance(v, dict) else v} |" for k, v in meta.items()),
         "",
     ]
     wall = {k: v for k, v in timings.items() if isinstance(v, (int, float))}
@@ -186,8 +186,8 @@ def _study_meta(folder: Path, name: str, meta: dict, problems: list[str], root: 
     return _read_json(own, problems, root) if own.exists() else meta
 
 
-def _by_run(made: dict) -> str:
-    """``studies_from`` as one cell: the studies of each run, then the run."""
+def by_run(made: dict) -> str:
+    """``studies_from`` (study -> run) as one line: the studies of each run, then the run."""
     runs: dict[str, list[str]] = {}
     for study, run in made.items():
         runs.setdefault(str(run), []).append(str(study))

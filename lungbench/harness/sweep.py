@@ -100,20 +100,39 @@ def _schedule_text(schedule: dict) -> str:
     return schedule["name"] + ("[" + ",".join(f"{k}={rest[k]}" for k in sorted(rest)) + "]" if rest else "")
 
 
+def _check_file_units(refs, units: str | None) -> None:
+    """Each mesh file read in ``units`` (before any run): a lung volume that says the units are
+    wrong is refused, naming the file (:func:`lungbench.geometry.loading.check_units`)."""
+    from lungbench.geometry.loading import ANATOMICAL, PHANTOM, check_units
+    from lungbench.harness.runner import cached_mesh
+
+    for ref in refs:
+        if PHANTOM.match(ref) or ANATOMICAL.match(ref) or ref.startswith("irregular:"):
+            continue
+        try:
+            check_units(cached_mesh(ref, units or "mm"), units)
+        except UserError as exc:
+            raise UserError(f"{ref}: {exc}") from None
+
+
 def _ordered(df: pd.DataFrame, leading) -> pd.DataFrame:
     first = [c for c in leading if c in df.columns]
     return df[first + sorted(c for c in df.columns if c not in first)]
 
 
-def run_sweep(out: Path, meshes, methods, scenarios=("upright",), schedules=("ramp",), units: str = "mm",
+def run_sweep(out: Path, meshes, methods, scenarios=("upright",), schedules=("ramp",), units: str | None = None,
               prepare_repeats: int = 3, reuse_failed: bool = False, dask: str | None = None, progress=True):
-    """Run the grid; write the tables, the summary and the figures; returns ``(runs, frames, run log)``."""
+    """Run the grid; write the tables, the summary and the figures; returns ``(runs, frames, run log)``.
+    ``units`` of the mesh files (None: mm, and a file whose lungs are implausible in mm is
+    refused, as ``deform`` refuses it)."""
     from tqdm import tqdm
 
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder")
-    specs = build_specs(expand_meshes(meshes), methods, scenarios, schedules, units, prepare_repeats)
+    mesh_refs = expand_meshes(meshes)
+    _check_file_units(mesh_refs, units)
+    specs = build_specs(mesh_refs, methods, scenarios, schedules, units or "mm", prepare_repeats)
     out.mkdir(parents=True, exist_ok=True)
     executor = None
     if dask:

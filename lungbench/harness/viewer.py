@@ -69,8 +69,9 @@ def _b64(array, dtype) -> str:
 
 
 def viewer_data(rest, faces, times, target_volume_ml, methods: list[MethodFrames], reference: str | None = None,
-                fps: float = 10.0, note: str = "") -> dict:
-    """The JSON the page reads: binary arrays as base64 Float32/Uint32, one entry per method."""
+                fps: float = 10.0, note: str = "", unit: str = "mm") -> dict:
+    """The JSON the page reads: binary arrays as base64 Float32/Uint32, one entry per method;
+    ``unit`` that of the coordinates (a ``deform`` output is in its mesh file's units)."""
     rest = np.asarray(rest, dtype=float)
     faces = np.asarray(faces)
     n_frames = min(len(times), *(len(m.displacements) for m in methods))
@@ -104,7 +105,7 @@ def viewer_data(rest, faces, times, target_volume_ml, methods: list[MethodFrames
         "fps": float(fps), "methods": entries, "reference": ref_index,
         "u_max": u_max, "d_max": d_max,
         "centre": [float(x) for x in (lo + hi) / 2], "radius": float(np.linalg.norm(hi - lo) / 2 + u_max),
-        "note": note,
+        "note": note, "unit": unit,
     }
 
 
@@ -218,10 +219,23 @@ def read_deform_dir(folder) -> tuple[np.ndarray, np.ndarray, list[float], Method
     return rest, faces, times, MethodFrames(folder.name, np.stack(displacements), volumes), targets
 
 
+def deform_units(folder: Path) -> str:
+    """The units a ``deform`` output's coordinates are in (its ``run.json``; mm without one)."""
+    try:
+        units = json.loads((Path(folder) / "run.json").read_text()).get("units", "mm")
+    except (OSError, ValueError, AttributeError):
+        return "mm"
+    return units if isinstance(units, str) and units else "mm"
+
+
 def deform_dir_data(folders, reference: str | None = None, max_mb: float = 200.0) -> dict:
     """Viewer data for one or more ``deform`` output folders of the same mesh (side by side;
     frames matched by index). ``reference``: one of the folders, for the difference colouring."""
     folders = [Path(f) for f in folders]
+    units = [deform_units(f) for f in folders]
+    if len(set(units)) > 1:
+        raise UserError("the outputs are in different units (" + ", ".join(f"{f}: {u}" for f, u in zip(folders, units))
+                        + "); show outputs of one mesh file read in the same --units together")
     runs = [read_deform_dir(f) for f in folders]
     rest, faces, times, _, targets = runs[0]
     for f, (r, fc, *_rest) in zip(folders[1:], runs[1:]):
@@ -240,7 +254,7 @@ def deform_dir_data(folders, reference: str | None = None, max_mb: float = 200.0
     fps = 1.0 / float(np.median(np.diff(times))) if len(times) > 1 and np.all(np.diff(times) > 0) else 10.0
     data = viewer_data(rest, faces, times, targets, methods, ref_label, fps,
                        note=f"{len(rest)} vertices; from {', '.join(str(f) for f in folders)}. "
-                            "Drag to orbit, scroll to zoom.")
+                            "Drag to orbit, scroll to zoom.", unit=units[0])
     size_mb = sum(len(m.get("frames", "")) + len(m.get("w", "")) for m in data["methods"]) / 1e6
     if size_mb > max_mb:
         raise UserError(f"the viewer's data would be {size_mb:.0f} MB (limit {max_mb:.0f} MB); deform over fewer "

@@ -192,7 +192,7 @@
   LungViewer.prototype.updateScale = function () {
     const top = this.mode === 0 ? this.data.u_max : this.data.d_max;
     this.meshes.forEach((p) => { p.material.uniforms.scale.value = top > 0 ? top : 1; p.material.uniforms.mode.value = this.mode; });
-    this.scaleText.textContent = `0 \u2013 ${top.toFixed(2)} mm ${this.mode === 0 ? "|u|" : "|u \u2212 u_ref|"}`;
+    this.scaleText.textContent = `0 \u2013 ${top.toPrecision(3)} ${this.data.unit || "mm"} ${this.mode === 0 ? "|u|" : "|u \u2212 u_ref|"}`;
   };
 
   LungViewer.prototype.setFrame = function (k) {
