@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# `bench --gpu` on a remote GPU machine whose results come back through a small output folder
+# ($OUT): the card is recorded, the GPU tests of the rivals run first (optional), then the bench
+# under a wall-clock limit, with results/gpu (without the run cache) tarred into $OUT every 15 s,
+# so a run cut short still returns every row it saved.
+#   [PYTHON=...]  OUT=/somewhere  TESTS_S=40  BENCH_S=540  [BENCH_ARGS="--only shot_solve"]  bash .ci/gpu-bench.sh
+set -u
+: "${OUT:?set OUT to the folder the results go to}"
+TESTS_S=${TESTS_S:-0}; BENCH_S=${BENCH_S:-540}
+cd "$(dirname "$0")/.."
+{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; nproc; date -u; } > "$OUT/card.txt" 2>&1
+echo "TESTS_S=$TESTS_S BENCH_S=$BENCH_S BENCH_ARGS=${BENCH_ARGS:-}; started $(date -u)" > "$OUT/applied.txt"
+if [ "$TESTS_S" -gt 0 ]; then  # the CUDA tests of xpbd and the device AMG (Warp cpu ones skip without its compiler)
+  timeout "$TESTS_S" "${PYTHON:-python}" -m pytest -q -p no:cacheprovider tests/test_xpbd.py tests/test_csr_cupy.py 2>&1 \
+    | tail -15 > "$OUT/tests.txt"
+fi
+echo "bench from $(date -u)" >> "$OUT/applied.txt"
+pack() { [ -d results/gpu ] && tar czf "$OUT/gpu.tgz.tmp" --exclude=gpu/runs -C results gpu && mv "$OUT/gpu.tgz.tmp" "$OUT/gpu.tgz"; }
+# shellcheck disable=SC2086  # BENCH_ARGS is a list of arguments
+( timeout "$BENCH_S" "${PYTHON:-python}" -m lungbench bench --gpu --out results ${BENCH_ARGS:-} > "$OUT/bench.txt" 2>&1
+  echo "rc=$?" >> "$OUT/bench.txt" ) &
+bench=$!
+while kill -0 "$bench" 2>/dev/null; do sleep 15; pack; done
+wait "$bench"
+pack
+echo "ended $(date -u)" >> "$OUT/applied.txt"
+tail -5 "$OUT/bench.txt"
