@@ -24,6 +24,20 @@ def test_deform_returns_frames_and_metrics():
     assert r.metrics.frame.dtype == "Int64" and isinstance(r.metrics.status.dtype, pd.CategoricalDtype)
 
 
+def test_the_bracket_form_is_the_same_run_as_params():
+    """"name[key=value;...]" gives the run that params= gives (deform's --method takes it too)."""
+    a = lungbench.deform("phantom:255", "southwell[solver=direct;rho=0.99]", schedule={"name": "ramp", "steps": 2})
+    b = lungbench.deform("phantom:255", "southwell", params={"solver": "direct", "rho": 0.99},
+                         schedule={"name": "ramp", "steps": 2})
+    assert a.status == b.status == "ok"
+    for x, y in zip(a.frames, b.frames):
+        assert np.array_equal(x, y)
+    from lungbench.core.errors import UserError
+
+    with pytest.raises(UserError, match="grid of 2 configurations"):
+        lungbench.deform("phantom:255", "southwell[solver=cg,direct]")
+
+
 def test_deform_refuses_bad_input():
     from lungbench.core.errors import UserError
 

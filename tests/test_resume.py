@@ -109,6 +109,25 @@ def test_a_config_mesh_that_cannot_load_is_refused_before_any_study_runs(tmp_pat
         assert sorted(f.name for f in out.iterdir()) == ["metadata.json"] and (out / "metadata.json").read_text() == "{}"
 
 
+def test_a_configs_methods_are_checked_and_made_tables_before_any_study_runs():
+    """A study's methods list: a table, or the text name / name[key=value]; an unknown method, a
+    bad parameter or an entry that is no method is refused naming its index."""
+    from lungbench.core.errors import ConfigError
+    from lungbench.harness.bench import check_config_methods
+
+    cfg = {"methods": ["southwell[solver=cg;rho=0.99]", "nurbs", {"method": "fem", "params": {"order": 2}}]}
+    check_config_methods("physiology", cfg)
+    assert cfg["methods"] == [{"method": "southwell", "params": {"solver": "cg", "rho": 0.99}},
+                              {"method": "nurbs", "params": {}}, {"method": "fem", "params": {"order": 2}}]
+    for methods, words in [(["southwel"], r"config physiology.methods\[0\]: unknown method 'southwel'; valid methods: "),
+                           (["nurbs", {"method": "southwell", "params": {"solver": "nope"}}],
+                            r"config physiology.methods\[1\]: southwell: solver='nope' is not valid"),
+                           ([3], r"config physiology.methods\[0\]: 3 is not a method"),
+                           (["southwell[solver=cg,jacobi]"], "is a grid of 2 configurations")]:
+        with pytest.raises(ConfigError, match=words):
+            check_config_methods("physiology", {"methods": methods})
+
+
 def test_a_config_mesh_too_big_for_the_memory_is_refused_before_any_study_runs(monkeypatch):
     from lungbench.core.errors import ConfigError
     from lungbench.geometry import loading

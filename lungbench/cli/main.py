@@ -185,7 +185,10 @@ def cmd_deform(args) -> int:
     schedule_name = args.schedule or scenario.schedule or "ramp"
     sched_params = {k: _number(k, v) for k, v in _parse_params(args.schedule_param).items()}
     schedule = Schedule.from_params(schedule_name, **sched_params)
-    params = _parse_params(args.param)
+    from lungbench.harness.sweep import one_configuration
+
+    args.method, in_brackets = one_configuration(args.method)  # name[key=value;...] as well as --param
+    params = {**in_brackets, **_parse_params(args.param)}
     registry.create(args.method, **params)
     check_formats(args.export)  # before the mesh is read
     staged = StagedFolder(args.out)

@@ -98,8 +98,12 @@ def deform(mesh: str, method: str, params: dict | None = None, scenario: str = "
     if "name" not in sched:
         raise UserError(f"deform: schedule {schedule!r} needs a name, e.g. {{'name': 'sine', 'cycles': 1}}")
     Schedule.from_params(**sched)
+    from lungbench.harness.sweep import one_configuration
+
     scenarios.get(scenario)
-    registry.create(method, **(params or {}))
+    method, in_brackets = one_configuration(method)  # "name[key=value;...]" as well as params
+    params = {**in_brackets, **(params or {})}
+    registry.create(method, **params)
     spec = RunSpec(mesh, method, dict(params or {}), scenario, {}, sched, units=units, prepare_repeats=prepare_repeats)
     frames = []
     record = execute(spec, on_frame=lambda k, positions, row: frames.append(np.array(positions, dtype=float)))

@@ -121,6 +121,35 @@ def config_meshes(cfg, where: str = ""):
             yield from config_meshes(value, path)
 
 
+def check_config_methods(study: str, cfg: dict) -> None:
+    """The study's ``methods`` list, each entry a table (``method`` and optional ``params``) or
+    the text ``name`` / ``name[key=value;...]``, made tables in place; an entry that is neither,
+    an unknown method (a plugin's included) or a bad parameter is refused with the key that
+    names it. (``references`` are not checked here: one this version cannot make is its study's
+    row saying why.)"""
+    entries = cfg.get("methods")
+    if not isinstance(entries, list):
+        return
+    from lungbench.contract import registry
+    from lungbench.harness.sweep import one_configuration
+
+    tables = []
+    for k, entry in enumerate(entries):
+        try:
+            if isinstance(entry, str):
+                name, params = one_configuration(entry)
+                entry = {"method": name, "params": params}
+            if not (isinstance(entry, dict) and isinstance(entry.get("method"), str)
+                    and isinstance(entry.get("params", {}), dict)):
+                raise UserError(f"{entry!r} is not a method; give {{ method = \"name\", params = {{ key = value }} }} "
+                                "or \"name[key=value]\"")
+            registry.create(entry["method"], **entry.get("params", {}))
+        except UserError as exc:
+            raise ConfigError(f"config {study}.methods[{k}]: {exc}") from None
+        tables.append({"params": {}, **entry})
+    cfg["methods"] = tables
+
+
 def check_config_meshes(study: str, cfg: dict) -> None:
     """Refuse the study's config if a mesh it names cannot load. Generated meshes are not built
     (their reference is checked); a mesh file is read and checked whole (a file broken inside,
@@ -153,7 +182,8 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
             raise UserError(f"none of {', '.join(names)} has a GPU part; GPU experiments: {', '.join(gpu_experiments())}")
         require_cuda()
     configs = study_configs(modules, smoke, user_config)
-    for name in modules:  # a study's mesh that cannot load is refused now, not after other studies ran
+    for name in modules:  # a study's method or mesh that cannot load is refused now, not after other studies ran
+        check_config_methods(name, configs[name])
         check_config_meshes(name, configs[name])
     parent = out
     if gpu:

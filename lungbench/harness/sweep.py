@@ -56,6 +56,16 @@ def parse_grid(text: str) -> list[tuple[str, dict]]:
     return [(name.strip(), dict(zip(keys, combo))) for combo in itertools.product(*(axes[k] for k in keys))]
 
 
+def one_configuration(text: str) -> tuple[str, dict]:
+    """``name`` or ``name[k=v;j=w]`` (one value a key) → ``(name, params)``; a grid of several
+    configurations is refused (``sweep`` runs grids)."""
+    combos = parse_grid(text)
+    if len(combos) != 1:
+        raise UserError(f"{text!r} is a grid of {len(combos)} configurations; give one value a key "
+                        "(name[key=value;key2=value2]), or run the grid with `lungbench sweep`")
+    return combos[0]
+
+
 def expand_meshes(items) -> list[str]:
     """Files, globs and phantoms, in the order given (a glob's matches sorted), each once."""
     out = []
