@@ -46,6 +46,13 @@ MERGE_TOLERANCE = 1e-9
 BYTES_PER_VERTEX = 2000  # rough peak memory of a run, for the too-big check
 
 
+def is_generated(ref) -> bool:
+    """Whether ``ref`` names a built-in mesh (``phantom:N``, ``anatomical:N``, their forms, or
+    ``irregular:…``) rather than a file."""
+    ref = str(ref)
+    return bool(PHANTOM.match(ref) or ANATOMICAL.match(ref)) or ref.startswith("irregular:")
+
+
 def load_mesh(ref: str, units: str = "mm", orientation: str = INTERNAL, side: str | None = None,
               hilum: str | None = None) -> Mesh:
     """A checked mesh in RAS from ``phantom:N``, ``anatomical:N`` (and their ``-left``/``-pair``
@@ -59,7 +66,7 @@ def load_mesh(ref: str, units: str = "mm", orientation: str = INTERNAL, side: st
     """
     orientation_matrix(orientation)  # validates the code
     code = str(orientation).strip().upper()
-    generated = bool(PHANTOM.match(str(ref)) or ANATOMICAL.match(str(ref))) or str(ref).startswith("irregular:")
+    generated = is_generated(ref)
     if generated and code != INTERNAL:
         raise UserError(f"--orientation {code} applies to mesh files; {ref} is built in RAS already")
     mesh = _load_reference(ref, units)

@@ -157,7 +157,7 @@ def check_config_meshes(study: str, cfg: dict) -> None:
     runs' cache). A size of a ladder is checked for its range only: one too big for this
     machine's memory is that run's refusal (a row saying so), not the whole bench's, and a run's
     ``max_vertices`` may skip it."""
-    from lungbench.geometry.loading import ANATOMICAL, PHANTOM, check_reference
+    from lungbench.geometry.loading import check_reference, is_generated
     from lungbench.harness.runner import cached_mesh
 
     # a study reading mesh files in other units or another frame names them beside its mesh keys
@@ -166,7 +166,7 @@ def check_config_meshes(study: str, cfg: dict) -> None:
     for path, ref, is_ladder in config_meshes(cfg):
         try:
             check_reference(ref, memory=not is_ladder)
-            if not (PHANTOM.match(ref) or ANATOMICAL.match(ref) or ref.startswith("irregular:")):
+            if not is_generated(ref):
                 cached_mesh(ref, units, orientation)
         except UserError as exc:
             raise ConfigError(f"config {study}.{path}: {exc}") from None  # from the TOML, --config or --set

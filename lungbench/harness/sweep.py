@@ -113,11 +113,11 @@ def _schedule_text(schedule: dict) -> str:
 def _check_file_units(refs, units: str | None) -> None:
     """Each mesh file read in ``units`` (before any run): a lung volume that says the units are
     wrong is refused, naming the file (:func:`lungbench.geometry.loading.check_units`)."""
-    from lungbench.geometry.loading import ANATOMICAL, PHANTOM, check_units
+    from lungbench.geometry.loading import check_units, is_generated
     from lungbench.harness.runner import cached_mesh
 
     for ref in refs:
-        if PHANTOM.match(ref) or ANATOMICAL.match(ref) or ref.startswith("irregular:"):
+        if is_generated(ref):
             continue
         try:
             check_units(cached_mesh(ref, units or "mm"), units)
