@@ -92,6 +92,8 @@ def compare_step(study: str, name: str, specs, refs, progress=None) -> list[dict
 def run(cfg: dict, out: Path, progress=None) -> None:
     usable = [e for e, reason in references(cfg) if not reason]
     missing = [{"reference": f"{e['method']}{e['params']}", "reason": reason} for e, reason in references(cfg) if reason]
+    for m in missing:  # the bench's tally lists them beside the runs
+        current_session().note({"short_label": m["reference"], "status": "skipped", "reason": m["reason"]})
     summaries, frames, pictures, strip, spread = [], [], {}, {}, []
     for mesh in cfg["meshes"]:
         refs = [RunSpec(mesh, e["method"], e["params"], cfg["scenario"], {}, dict(cfg["schedule"])) for e in usable]

@@ -20,7 +20,7 @@ from lungbench.geometry.anatomy import lung_anatomy
 from lungbench.harness.breathing_metrics import QUANTITIES, breathing_measures
 from lungbench.harness.reference import unavailable
 from lungbench.harness.results import read_table, write_table
-from lungbench.harness.runner import RunSpec, cached_mesh, run_many
+from lungbench.harness.runner import RunSpec, cached_mesh, current_session, run_many
 from lungbench.physiology import human_ranges, scenarios
 from lungbench.physiology.schedules import ML
 
@@ -112,6 +112,10 @@ def run(cfg: dict, out: Path, progress=None, cache_dir=None) -> None:
             if not note:
                 specs.append(RunSpec(cfg["mesh"], method, params, cfg["scenario"], {}, schedule, cfg["units"],
                                      cfg["orientation"]))
+    for base, note in cases:  # an entry this version cannot make: the bench's tally lists it beside the runs
+        if note:
+            current_session().note({"short_label": base["short_label"], "mesh": cfg["mesh"], "scenario": cfg["scenario"],
+                                    "status": "skipped", "reason": note}, study=NAME)
     if progress is not None:
         progress.update(sum(1 for _, note in cases if note))
     records = iter(run_many(specs, cache_dir, progress, capture_fields=True, study=NAME))

@@ -176,3 +176,19 @@ def test_a_reference_this_version_lacks_is_skipped_with_the_reason():
 
     assert "unknown parameter" in unavailable("fem", {"loading": "cavity", "no_such_knob": 1})
     assert unavailable("fem", {"loading": "cavity"}) == ""
+
+
+def test_a_reference_this_version_cannot_make_is_in_the_bench_tally(tmp_path):
+    """A reference entry fem cannot make is a skipped row with the reason, and the bench's run
+    log (the closing tally) lists it beside the runs."""
+    from lungbench.harness.bench import run_bench
+
+    result = run_bench(tmp_path, smoke=True, only="physiology",
+                       user_config={"physiology": {"references": [{"method": "fem", "params": {"loading": "magic"}}],
+                                                   "methods": ["southwell[solver=cg]"]}})
+    skipped = [r for r in result.runs if r["status"] == "skipped"]
+    assert skipped and all("loading='magic' is not valid" in r["reason"] for r in skipped)
+    import pandas as pd
+
+    scores = pd.read_csv(tmp_path / "physiology" / "scorecard.csv")
+    assert set(scores[scores.role == "reference"].status) == {"skipped"}
