@@ -50,7 +50,8 @@ def test_deform_refuses_bad_input():
 def test_load_results_types_and_metadata(tmp_path):
     (tmp_path / "metadata.json").write_text('{"cpu": "a cpu", "git_sha": "abc"}')
     (tmp_path / "study").mkdir()
-    (tmp_path / "study" / "runs.csv").write_text("label,n_vertices,status,max_flipped_triangles\nm,255,ok,0\nm,1000,failed,\n")
+    (tmp_path / "study" / "runs.csv").write_text("label,n_vertices,status,max_flipped_triangles,solver_iterations,"
+                                                 "substeps_per_frame\nm,255,ok,0,12.0,58.5\nm,1000,failed,,,60\n")
     (tmp_path / "runs").mkdir()
     (tmp_path / "runs" / "cache.csv").write_text("x\n1\n")  # the run cache is not a result
     tables = lungbench.load_results(tmp_path)
@@ -58,6 +59,8 @@ def test_load_results_types_and_metadata(tmp_path):
     df = tables["study/runs"]
     assert df.attrs["metadata"]["cpu"] == "a cpu"
     assert df.n_vertices.dtype == "Int64" and df.max_flipped_triangles.isna().tolist() == [False, True]
+    assert df.solver_iterations.dtype == "Int64" and df.solver_iterations.tolist()[0] == 12  # a count, missing once
+    assert df.substeps_per_frame.dtype == "float64"  # a mean, not a count
     assert list(df.status.cat.categories) == ["failed", "ok"]
 
 

@@ -466,6 +466,16 @@ def test_report_names_unreadable_files_and_missing_sections(tmp_path, capsys):
     for name in names():  # every section is listed as missing, with its reason
         assert f"(`{name}`)" in top
     assert "`stiffness`): rows unreadable: stiffness/runs.csv cannot be read (empty file)" in top
+    # a table cut in its last row (pandas would read the partial row as data) is named too
+    (folder / "metadata.json").write_text('{"git_sha": "abc"}')
+    whole = "label,status,prepare_s\na,ok,1.0\nb,ok,2.0\n"
+    (folder / "stiffness" / "runs.csv").write_text(whole[:-6])
+    assert main(["report", str(folder)]) == 0
+    assert "stiffness/runs.csv cannot be read (cut short: its last line is incomplete)" in capsys.readouterr().err
+    from lungbench.harness.api import load_results
+
+    with pytest.raises(UserError, match="cut short"):
+        load_results(folder)
     # a bench that says which experiments it ran (--only): the others are not "missing"
     (folder / "metadata.json").write_text(json.dumps({"smoke": True, "experiments": ["stiffness"]}))
     assert main(["report", str(folder)]) == 0

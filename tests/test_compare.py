@@ -96,6 +96,9 @@ def test_user_errors_exit_2(tmp_path):
     _folder(tmp_path / "old")
     p = _cli(tmp_path / "old", tmp_path / "nowhere")
     assert p.returncode == 2 and "not a results folder" in p.stderr
+    (tmp_path / "empty").mkdir()
+    p = _cli(tmp_path / "old", tmp_path / "empty")  # a folder, but no results in it
+    assert p.returncode == 2 and "holds no results" in p.stderr
     p = _cli(tmp_path / "old", tmp_path / "old", "--factor", "0.5")
     assert p.returncode == 2 and "--factor" in p.stderr
 
@@ -154,3 +157,13 @@ def test_a_gpu_studys_own_record_is_not_a_separate_run_and_tolerance_0_is_exact(
     _folder(tmp_path / "near", rows=[{**rows[0], "upper_third_cc_mm": 0.2 * (1 + 1.3e-5)}])
     assert _cli(tmp_path / "old", tmp_path / "near").returncode == 0
     assert _cli(tmp_path / "old", tmp_path / "near", "--tolerance", "0").returncode == 1
+
+
+def test_a_table_cut_short_is_named_unreadable_not_compared_as_missing_rows(tmp_path):
+    _folder(tmp_path / "old")
+    _folder(tmp_path / "new")
+    table = tmp_path / "new" / "study" / "runs.csv"
+    data = table.read_bytes()
+    table.write_bytes(data[: len(data) - 20])  # the last row cut in the middle
+    p = _cli(tmp_path / "old", tmp_path / "new")
+    assert p.returncode == 1 and "cut short" in p.stdout, p.stdout

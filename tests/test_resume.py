@@ -161,7 +161,11 @@ def test_only_into_a_full_bench_keeps_the_other_timings_and_says_where_they_came
     assert meta["only"] == "paper_claims"
     assert meta["other_studies_from"] == "git abc123, started 2026-01-01 00:00:00 UTC"
     run_bench(tmp_path, smoke=True, only="paper_claims")  # a second --only: still the first full run
-    assert json.loads((tmp_path / "metadata.json").read_text())["other_studies_from"] == meta["other_studies_from"]
+    again = json.loads((tmp_path / "metadata.json").read_text())
+    assert again["other_studies_from"] == meta["other_studies_from"]
+    # its rows come from the cache: made by the first --only run, and the record says so
+    assert again["reused_from_cache"] == "paper_claims"
+    assert again["studies_from"]["paper_claims"] == meta["studies_from"]["paper_claims"]
 
 
 def test_each_study_names_the_run_that_made_its_rows_across_only_runs(tmp_path):
@@ -185,3 +189,13 @@ def test_each_study_names_the_run_that_made_its_rows_across_only_runs(tmp_path):
     report = (tmp_path / "REPORT.md").read_text()
     assert "shot_solve: git def456, started 2026-02-02 00:00:00 UTC" in report
     assert "shot_solve: git def456" in meta["other_studies_from"] and "git abc123" in meta["other_studies_from"]
+
+
+def test_only_naming_no_experiment_is_refused_not_run_as_the_whole_bench(tmp_path):
+    from lungbench.core.errors import UserError
+    from lungbench.harness.bench import run_bench
+
+    for only in ("", " , "):
+        with pytest.raises(UserError, match="names no experiment"):
+            run_bench(tmp_path / "o", smoke=True, only=only)
+    assert not (tmp_path / "o").exists()

@@ -527,7 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--factor", type=float, default=1.5, help="timing ratio listed beyond this (default 1.5)")
     s.add_argument("--tolerance", type=float, default=1e-6,
                    help="relative tolerance of non-timing numbers (default 1e-6)")
-    s.add_argument("--min-seconds", type=float, default=1e-3, help="timings below this in both are not judged")
+    s.add_argument("--min-seconds", type=float, default=1e-3, help="timings below this in both are not judged (default 1e-3 s)")
     s.add_argument("--ignore-timings", action="store_true", help="list timing ratios but never count them as regressions")
     s.set_defaults(func=cmd_compare)
 

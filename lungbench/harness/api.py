@@ -15,11 +15,15 @@ import numpy as np
 import pandas as pd
 
 from lungbench.core.errors import UserError
+from lungbench.harness.results import CutShort, read_table
 
 #: columns of a result table with a fixed type (the others as pandas infers them)
+#: counts: integers with missing values (``Int64``) wherever every value is whole
+COUNTS = ("n_vertices", "frame", "n_frames", "max_flipped_triangles", "flipped_triangles", "solver_iterations",
+          "iterations", "substeps_done", "n_tets", "n_dofs", "n_springs", "levels", "prepare_repeats",
+          "degraded_frames", "n_components")
 _TYPES = {"status": "category", "method": "category", "scenario": "category", "schedule": "category",
-          "n_vertices": "Int64", "frame": "Int64", "n_frames": "Int64", "max_flipped_triangles": "Int64",
-          "flipped_triangles": "Int64", "extrapolated": "boolean", "physical_rho": "boolean", "rational": "boolean"}
+          **{c: "Int64" for c in COUNTS}, "extrapolated": "boolean", "physical_rho": "boolean", "rational": "boolean"}
 
 
 def _typed(df: pd.DataFrame) -> pd.DataFrame:
@@ -58,9 +62,11 @@ def load_results(folder) -> dict[str, pd.DataFrame]:
             continue  # the run cache
         meta_dir = folder / "gpu" if rel.parts[0] == "gpu" else folder
         try:
-            df = pd.read_csv(path)
+            df = read_table(path)
         except pd.errors.EmptyDataError:
             df = pd.DataFrame()
+        except CutShort as exc:
+            raise UserError(f"load_results: {exc}") from None
         df = _typed(df)
         df.attrs["metadata"] = _metadata(meta_dir)
         df.attrs["path"] = str(path)

@@ -174,7 +174,9 @@ def check_config_meshes(study: str, cfg: dict) -> None:
 
 def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool = False, user_config: dict | None = None,
               reuse_failed: bool = False, dask: str | None = None, parallel_timing: bool = False) -> BenchResult:
-    names = studies.names() if not only else tuple(n.strip() for n in only.split(",") if n.strip())
+    names = studies.names() if only is None else tuple(n.strip() for n in only.split(",") if n.strip())
+    if not names:
+        raise UserError(f"--only {only!r} names no experiment; give comma-separated names of: {', '.join(studies.names())}")
     modules = {n: experiment(n) for n in names}  # unknown names fail before any work
     if gpu:  # the experiments with a CUDA part
         modules = {n: m for n, m in modules.items() if "gpu" in inspect.signature(m.run).parameters}
@@ -191,7 +193,8 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
     out.mkdir(parents=True, exist_ok=True)
     meta = {**metadata(), "smoke": smoke, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     earlier = _earlier_run(out) if only else None
-    made = studies_from(earlier, modules, f"git {meta.get('git_sha', '?')}, started {meta['started']}")
+    this_run = f"git {meta.get('git_sha', '?')}, started {meta['started']}"
+    made = studies_from(earlier, modules, this_run)
     if earlier is not None:  # --only into a folder of a whole bench: the other studies' rows stay
         meta["only"] = ", ".join(modules)
         others = {n: run for n, run in made.items() if n not in modules}
@@ -227,8 +230,10 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
                     (folder / "metadata.json").unlink(missing_ok=True)
                 result = cached_study(name, cfg, folder, lambda: _call(module.run, configs[name], folder, bar,
                                                                        cache_dir=out / "runs", gpu=gpu),
-                                      bar, _call(module.steps, configs[name], gpu=gpu))
+                                      bar, _call(module.steps, configs[name], gpu=gpu), made_by=this_run)
                 timings[name] = result["seconds"]
+                if result["reused"]:  # the rows of the run that computed them, restored from the cache
+                    made[name] = result["made_by"] or "an earlier run (restored from the runs cache)"
                 if gpu:  # GPU runs are rare and often one study at a time: each study names its own run
                     # (written after the study, so never cached as one of its files; a study cut
                     # short has none, and the GPU folder's metadata.json, this run's, names it)

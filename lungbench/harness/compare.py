@@ -33,6 +33,7 @@ from pathlib import Path
 import pandas as pd
 
 from lungbench.core.errors import UserError
+from lungbench.harness.results import CutShort, read_table
 
 #: numeric columns that say which case a row is (not results)
 CASE_COLUMNS = ("n_vertices", "frame", "time_s", "stiffness_scale", "compliance_scale", "tumour_stiffness", "rho",
@@ -123,7 +124,9 @@ def _tables(folder: Path) -> dict[str, Path]:
 
 def _read(path: Path):
     try:
-        return pd.read_csv(path)
+        return read_table(path)
+    except CutShort:
+        return "unreadable (cut short: its last line is incomplete)"
     except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError) as exc:
         return f"unreadable ({type(exc).__name__})"
 
@@ -176,6 +179,9 @@ def compare_folders(old, new, factor: float = 1.5, tolerance: float = 1e-6, min_
     for f in (old, new):
         if not f.is_dir():
             raise UserError(f"compare: {f} is not a results folder")
+        if not (f / "metadata.json").exists() and not _tables(f):
+            raise UserError(f"compare: {f} holds no results (no metadata.json, no tables); "
+                            f"run `lungbench bench --out {f}` first")
     if not factor > 1.0:
         raise UserError(f"compare: --factor must be above 1, got {factor}")
     if not tolerance >= 0.0:

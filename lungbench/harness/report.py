@@ -15,6 +15,7 @@ from lungbench.core.errors import UserError
 from lungbench.core.files import atomic_write_text, note
 from lungbench.harness import studies
 from lungbench.harness.studies import experiment
+from lungbench.harness.results import CutShort, read_table
 
 
 def _read_json(path: Path, problems: list[str], root: Path) -> dict:
@@ -33,9 +34,11 @@ def unreadable_tables(sub: Path, root: Path) -> list[str]:
     out = []
     for csv in sorted(sub.glob("*.csv")):
         try:
-            pd.read_csv(csv)
+            read_table(csv)
         except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError, OSError, ValueError) as exc:
-            what = "empty file" if isinstance(exc, pd.errors.EmptyDataError) else f"{type(exc).__name__}: {exc}"
+            what = ("empty file" if isinstance(exc, pd.errors.EmptyDataError)
+                    else "cut short: its last line is incomplete" if isinstance(exc, CutShort)
+                    else f"{type(exc).__name__}: {exc}")
             out.append(f"`{csv.relative_to(root)}` cannot be read ({' '.join(what.split())})")
     return out
 

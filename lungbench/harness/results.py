@@ -13,5 +13,23 @@ def write_table(path, rows) -> pd.DataFrame:
     return df
 
 
+class CutShort(ValueError):
+    """A result table whose last line is incomplete: its writer was stopped mid-file, or it
+    was truncated since (every table lungbench writes ends with a line break)."""
+
+
 def read_table(path) -> pd.DataFrame:
+    """A saved table; :class:`CutShort` when its last line is incomplete (pandas would read the
+    partial row as data)."""
+    check_complete(path)
     return pd.read_csv(path)
+
+
+def check_complete(path) -> None:
+    with open(path, "rb") as fh:
+        fh.seek(0, 2)
+        if fh.tell() == 0:
+            return  # empty: pandas says so itself
+        fh.seek(-1, 2)
+        if fh.read(1) != b"\n":
+            raise CutShort(f"{path}: cut short (its last line is incomplete); rerun the bench into its folder")

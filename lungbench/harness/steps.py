@@ -125,10 +125,11 @@ def _sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def cached_study(name: str, config, folder: Path, run, progress=None, ticks: int = 0) -> dict:
+def cached_study(name: str, config, folder: Path, run, progress=None, ticks: int = 0, made_by: str = "") -> dict:
     """Run a whole study (``run()`` writes its files into ``folder``) or restore the files of an
     earlier identical one. Returns ``{"seconds": wall time of the run that made the files,
-    "reused": bool}``. The files a study wrote are the ones modified while it ran."""
+    "reused": bool, "made_by": the ``made_by`` of the run that made them ("" if it gave none)}``.
+    The files a study wrote are the ones modified while it ran."""
     current = current_session()
     root = current.cache_dir / "studies" if current.cache_dir else None
     key = step_key(name, "__study__", config)
@@ -143,7 +144,7 @@ def cached_study(name: str, config, folder: Path, run, progress=None, ticks: int
             current.runs.append(r)
         if progress is not None and ticks:
             progress.update(ticks)
-        return {"seconds": manifest["seconds"], "reused": True}
+        return {"seconds": manifest["seconds"], "reused": True, "made_by": manifest.get("made_by", "")}
     before = len(current.runs)
     started = time.time() - 1.0  # file times have a coarse resolution on some file systems
     t0 = time.perf_counter()
@@ -160,8 +161,8 @@ def cached_study(name: str, config, folder: Path, run, progress=None, ticks: int
             atomic_write_bytes(entry / "files" / rel, p.read_bytes())
             files[rel] = _sha(p)
         write_json(entry / "manifest.json", {"study": name, "seconds": seconds, "files": files,
-                                             "runs": current.runs[before:]})
-    return {"seconds": seconds, "reused": False}
+                                             "runs": current.runs[before:], "made_by": made_by})
+    return {"seconds": seconds, "reused": False, "made_by": made_by}
 
 
 def _read_manifest(entry: Path):
