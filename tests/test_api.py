@@ -36,6 +36,25 @@ def test_the_bracket_form_is_the_same_run_as_params():
 
     with pytest.raises(UserError, match="grid of 2 configurations"):
         lungbench.deform("phantom:255", "southwell[solver=cg,direct]")
+    with pytest.raises(UserError, match="solver given both"):
+        lungbench.deform("phantom:255", "southwell[solver=cg]", params={"solver": "direct"})
+    with pytest.raises(UserError, match="rho is given twice"):
+        lungbench.deform("phantom:255", "southwell[rho=0.9;rho=0.99]")
+
+
+def test_a_parameter_of_the_wrong_kind_is_refused_in_one_line():
+    """A list or a table where a number is asked (from a TOML config or name[k={...}]) is a
+    UserError naming the kind, not a TypeError inside the method; an integral float is an int."""
+    from lungbench.contract import registry
+    from lungbench.core.errors import UserError
+
+    with pytest.raises(UserError, match=r"rho=\[1\] must be a number \(its default is 0.9\)"):
+        registry.create("southwell", rho=[1])
+    with pytest.raises(UserError, match="must be an integer"):
+        registry.create("arap", iterations=2.5)
+    assert registry.create("arap", iterations=1e1).params["iterations"] == 10
+    with pytest.raises(UserError, match="must be a number"):
+        lungbench.deform("phantom:255", "southwell[tol={a=1}]")
 
 
 def test_deform_refuses_bad_input():

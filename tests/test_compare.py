@@ -167,3 +167,12 @@ def test_a_table_cut_short_is_named_unreadable_not_compared_as_missing_rows(tmp_
     table.write_bytes(data[: len(data) - 20])  # the last row cut in the middle
     p = _cli(tmp_path / "old", tmp_path / "new")
     assert p.returncode == 1 and "cut short" in p.stdout, p.stdout
+
+
+def test_an_old_table_that_cannot_be_read_is_listed_so_a_pass_never_hides_it(tmp_path):
+    _folder(tmp_path / "old")
+    _folder(tmp_path / "new")
+    table = tmp_path / "old" / "study" / "runs.csv"
+    table.write_bytes(table.read_bytes()[:-20])
+    p = _cli(tmp_path / "old", tmp_path / "new")
+    assert p.returncode == 1 and "the old one is unreadable (cut short" in p.stdout, p.stdout

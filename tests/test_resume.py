@@ -123,6 +123,7 @@ def test_a_configs_methods_are_checked_and_made_tables_before_any_study_runs():
                            (["nurbs", {"method": "southwell", "params": {"solver": "nope"}}],
                             r"config physiology.methods\[1\]: southwell: solver='nope' is not valid"),
                            ([3], r"config physiology.methods\[0\]: 3 is not a method"),
+                           ([{"method": "southwell", "params": {"rho": [1]}}], r"rho=\[1\] must be a number"),
                            (["southwell[solver=cg,jacobi]"], "is a grid of 2 configurations")]:
         with pytest.raises(ConfigError, match=words):
             check_config_methods("physiology", {"methods": methods})

@@ -187,8 +187,7 @@ def cmd_deform(args) -> int:
     schedule = Schedule.from_params(schedule_name, **sched_params)
     from lungbench.harness.sweep import one_configuration
 
-    args.method, in_brackets = one_configuration(args.method)  # name[key=value;...] as well as --param
-    params = {**in_brackets, **_parse_params(args.param)}
+    args.method, params = one_configuration(args.method, _parse_params(args.param))  # name[key=value;...] too
     registry.create(args.method, **params)
     check_formats(args.export)  # before the mesh is read
     staged = StagedFolder(args.out)

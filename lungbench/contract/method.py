@@ -94,6 +94,10 @@ class Method:
                 value = parse_value(value, default)
             elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
                 value = float(value)
+            elif (isinstance(default, int) and not isinstance(default, bool) and isinstance(value, float)
+                  and value.is_integer()):
+                value = int(value)  # 1e1 from a TOML config or name[k=1e1] is the integer 10
+            value = self._of_the_defaults_kind(key, value, default)
             choices = self.parameters[key]
             if isinstance(default, str) and value not in choices:
                 raise UserError(
@@ -104,6 +108,21 @@ class Method:
             values[key] = value
         self.params = values
         self.validate()
+
+    def _of_the_defaults_kind(self, key: str, value, default):
+        """``value`` if it is of the kind of ``default`` (a bool, an integer, a number); a
+        UserError naming the kind otherwise (a list or a table from a config, ...)."""
+        if isinstance(default, bool):
+            ok, kind = isinstance(value, bool), "true or false"
+        elif isinstance(default, int):
+            ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
+        elif isinstance(default, float):
+            ok, kind = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+        else:  # a text is checked against its values; other kinds are the method's own to check
+            return value
+        if not ok:
+            raise UserError(f"{self.name}: {key}={value!r} must be {kind} (its default is {default!r})")
+        return value
 
     # ---- overridable ------------------------------------------------------------------------
     def validate(self) -> None:

@@ -107,8 +107,7 @@ def deform(mesh: str, method: str, params: dict | None = None, scenario: str = "
     from lungbench.harness.sweep import one_configuration
 
     scenarios.get(scenario)
-    method, in_brackets = one_configuration(method)  # "name[key=value;...]" as well as params
-    params = {**in_brackets, **(params or {})}
+    method, params = one_configuration(method, params)  # "name[key=value;...]" as well as params
     registry.create(method, **params)
     spec = RunSpec(mesh, method, dict(params or {}), scenario, {}, sched, units=units, prepare_repeats=prepare_repeats)
     frames = []

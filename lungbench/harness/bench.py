@@ -238,7 +238,8 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
                     # (written after the study, so never cached as one of its files; a study cut
                     # short has none, and the GPU folder's metadata.json, this run's, names it)
                     write_json(folder / "metadata.json", {**meta, "study": name,
-                                                          **({"reused_from_cache": True} if result["reused"] else {})})
+                                                          **({"reused_from_cache": True, "made_by": made[name]}
+                                                             if result["reused"] else {})})
                 if result["reused"]:
                     reused.append(name)
                 if s.parallel_runs > before:
@@ -299,7 +300,9 @@ def method_cases(smoke: bool = True) -> list[tuple[str, dict]]:
     for name in studies.names():
         module = experiment(name)
         if hasattr(module, "method_cases"):
-            cases += module.method_cases(load_config(name, smoke))
+            cfg = dict(load_config(name, smoke))
+            check_config_methods(name, cfg)  # its methods as tables, whichever form the config uses
+            cases += module.method_cases(cfg)
     unique = {}
     for method, params in cases:
         unique.setdefault(registry.create(method, **params).label, (method, params))

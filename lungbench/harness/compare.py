@@ -208,6 +208,8 @@ def compare_folders(old, new, factor: float = 1.5, tolerance: float = 1e-6, min_
         if isinstance(a, str) or isinstance(b, str):
             if isinstance(b, str):
                 result.missing.append(f"table {name}: {b}")
+            else:  # the old side cannot be compared with: said, so a pass never hides it
+                result.missing.append(f"table {name}: the old one is {a}")
             continue
         result.tables += 1
         _compare_table(name, a, b, result, factor, tolerance, min_seconds)

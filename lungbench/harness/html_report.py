@@ -22,6 +22,7 @@ import pandas as pd
 from lungbench.core.errors import UserError
 from lungbench.core.files import atomic_write_text
 from lungbench.harness import viewer, web
+from lungbench.harness.results import CutShort, read_table
 
 log = logging.getLogger(__name__)
 
@@ -33,7 +34,10 @@ _COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#
 def _csv(folder: Path, *candidates: str) -> pd.DataFrame | None:
     for rel in candidates:
         if (folder / rel).exists():
-            return pd.read_csv(folder / rel)
+            try:
+                return read_table(folder / rel)
+            except CutShort:
+                return None  # named unreadable by the Markdown report beside it
     return None
 
 

@@ -130,8 +130,8 @@ def status_tally(folder: Path) -> pd.DataFrame:
     for name in studies.names():
         for csv in sorted((folder / name).glob("*.csv")) if (folder / name).is_dir() else ():
             try:
-                df = pd.read_csv(csv)
-            except Exception:  # noqa: BLE001 - unreadable tables are reported elsewhere
+                df = read_table(csv)
+            except Exception:  # noqa: BLE001 - unreadable tables (cut short included) are reported elsewhere
                 continue
             label = next((c for c in ("method", "short_label", "label") if c in df.columns), None)
             if "status" not in df.columns or label is None or "frame" in df.columns or df.empty:

@@ -49,6 +49,8 @@ def parse_grid(text: str) -> list[tuple[str, dict]]:
         key, sep, values = part.partition("=")
         if not sep or not key.strip() or not values.strip():
             raise UserError(f"grid {text!r}: {part!r} is not key=v1,v2")
+        if key.strip() in axes:
+            raise UserError(f"grid {text!r}: {key.strip()} is given twice; give it once (key=v1,v2)")
         axes[key.strip()] = [parse_value(v.strip()) for v in values.split(",") if v.strip()]
     if not name.strip():
         raise UserError(f"grid {text!r}: the name is missing before [")
@@ -56,14 +58,19 @@ def parse_grid(text: str) -> list[tuple[str, dict]]:
     return [(name.strip(), dict(zip(keys, combo))) for combo in itertools.product(*(axes[k] for k in keys))]
 
 
-def one_configuration(text: str) -> tuple[str, dict]:
-    """``name`` or ``name[k=v;j=w]`` (one value a key) → ``(name, params)``; a grid of several
-    configurations is refused (``sweep`` runs grids)."""
+def one_configuration(text: str, params: dict | None = None) -> tuple[str, dict]:
+    """``name`` or ``name[k=v;j=w]`` (one value a key) → ``(name, params)``, with ``params``
+    (``--param``) added; a grid of several configurations, or a key given both ways, is refused
+    (``sweep`` runs grids)."""
     combos = parse_grid(text)
     if len(combos) != 1:
         raise UserError(f"{text!r} is a grid of {len(combos)} configurations; give one value a key "
                         "(name[key=value;key2=value2]), or run the grid with `lungbench sweep`")
-    return combos[0]
+    name, in_brackets = combos[0]
+    both = sorted(set(in_brackets) & set(params or {}))
+    if both:
+        raise UserError(f"{', '.join(both)} given both in {text!r} and as a parameter; give each once")
+    return name, {**in_brackets, **(params or {})}
 
 
 def expand_meshes(items) -> list[str]:
