@@ -68,3 +68,24 @@ def test_bad_addresses_are_user_errors():
     for bad in ("local:0", "local:two", "nowhere"):
         with pytest.raises(UserError):
             open_executor(bad)
+
+
+def test_a_bad_address_leaves_the_output_folder_as_it_was(tmp_path):
+    """bench into an earlier bench's folder and sweep into a new one, each with an address that
+    cannot be used: refused before anything is written (the earlier record stays, no folder)."""
+    import json
+
+    from lungbench.core.errors import UserError
+    from lungbench.harness.bench import run_bench
+    from lungbench.harness.sweep import run_sweep
+
+    out = tmp_path / "bench"
+    out.mkdir()
+    (out / "metadata.json").write_text(json.dumps({"git_sha": "abc", "started": "earlier"}))
+    with pytest.raises(UserError, match="local:0"):
+        run_bench(out, smoke=True, only="meshes", dask="local:0")
+    assert sorted(p.name for p in out.iterdir()) == ["metadata.json"]
+    assert json.loads((out / "metadata.json").read_text()) == {"git_sha": "abc", "started": "earlier"}
+    with pytest.raises(UserError, match="nonsense"):
+        run_sweep(tmp_path / "sweep", ["phantom:255"], ["southwell[solver=cg]"], dask="nonsense", progress=False)
+    assert not (tmp_path / "sweep").exists()

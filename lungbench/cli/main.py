@@ -485,7 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write even when the estimated output is above the budget (2 GiB) or the free disk space")
     s.add_argument("--lung-shares", default=None, metavar="A,B",
                    help="how the volume change splits between the lungs (default: by rest volume)")
-    s.add_argument("--export", default="pvd", metavar="LIST", help="comma-separated: pvd, xdmf, obj, ply, gif")
+    s.add_argument("--export", default="pvd", metavar="LIST", help="comma-separated: pvd, xdmf, obj, ply, stl, gif")
     s.add_argument("--out", required=True, help="output folder")
     _anatomy_flags(s)
     s.set_defaults(func=cmd_deform)
@@ -501,7 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--reuse-failed", action="store_true", help="reuse cached runs that failed or crashed")
     s.add_argument("--dask", default=None, metavar="ADDRESS", help="runs as Dask tasks: local:N, local-cuda:N or tcp://HOST:8786")
     s.add_argument("--parallel-timing", action="store_true",
-                   help="with --dask, let the timing-sensitive runs (scaling) go to the workers too")
+                   help="with --dask, let the timing-sensitive runs (scaling, paper_claims, convergence) go to the "
+                        "workers too")
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("sweep", help="a grid of meshes x methods x scenarios x schedules into tidy tables")

@@ -187,26 +187,8 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
     for name in modules:  # a study's method or mesh that cannot load is refused now, not after other studies ran
         check_config_methods(name, configs[name])
         check_config_meshes(name, configs[name])
-    parent = out
-    if gpu:
-        out = out / "gpu"
-    out.mkdir(parents=True, exist_ok=True)
-    meta = {**metadata(), "smoke": smoke, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
-    earlier = _earlier_run(out) if only else None
-    this_run = f"git {meta.get('git_sha', '?')}, started {meta['started']}"
-    made = studies_from(earlier, modules, this_run)
-    if earlier is not None:  # --only into a folder of a whole bench: the other studies' rows stay
-        meta["only"] = ", ".join(modules)
-        others = {n: run for n, run in made.items() if n not in modules}
-        meta["other_studies_from"] = (next(iter(others.values())) if len(set(others.values())) == 1
-                                      else by_run(others))
-    if gpu:
-        meta.update(gpu=gpu_name(), gpu_run=True)
-    else:
-        meta["studies_from"] = made
-    if user_config:
-        meta["user_config"] = ", ".join(f"{n}.{k}" for n, t in sorted(user_config.items()) for k in sorted(t))
-    write_json(out / "metadata.json", meta)
+    # the steps (which check the configs) and the Dask cluster before anything is written: a
+    # refusal leaves --out as it was
     total = sum(_call(m.steps, configs[n], gpu=gpu) for n, m in modules.items())
     timings, reused, parallel = {}, [], {}
     executor = None
@@ -216,6 +198,26 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
         executor = open_executor(dask)
         described = executor.describe()
     try:
+        parent = out
+        if gpu:
+            out = out / "gpu"
+        out.mkdir(parents=True, exist_ok=True)
+        meta = {**metadata(), "smoke": smoke, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+        earlier = _earlier_run(out) if only else None
+        this_run = f"git {meta.get('git_sha', '?')}, started {meta['started']}"
+        made = studies_from(earlier, modules, this_run)
+        if earlier is not None:  # --only into a folder of a whole bench: the other studies' rows stay
+            meta["only"] = ", ".join(modules)
+            others = {n: run for n, run in made.items() if n not in modules}
+            meta["other_studies_from"] = (next(iter(others.values())) if len(set(others.values())) == 1
+                                          else by_run(others))
+        if gpu:
+            meta.update(gpu=gpu_name(), gpu_run=True)
+        else:
+            meta["studies_from"] = made
+        if user_config:
+            meta["user_config"] = ", ".join(f"{n}.{k}" for n, t in sorted(user_config.items()) for k in sorted(t))
+        write_json(out / "metadata.json", meta)
         with session(out / "runs", reuse_failed=reuse_failed, executor=executor, parallel_timing=parallel_timing) as s, \
                 tqdm(total=total, desc="bench", unit="step", dynamic_ncols=True) as bar:
             for name, module in modules.items():

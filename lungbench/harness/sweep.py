@@ -150,14 +150,14 @@ def run_sweep(out: Path, meshes, methods, scenarios=("upright",), schedules=("ra
     mesh_refs = expand_meshes(meshes)
     _check_file_units(mesh_refs, units)
     specs = build_specs(mesh_refs, methods, scenarios, schedules, units or "mm", prepare_repeats)
-    out.mkdir(parents=True, exist_ok=True)
     executor = None
-    if dask:
+    if dask:  # the cluster before the folder: a refused address writes nothing
         from lungbench.harness.distributed import open_executor
 
         executor = open_executor(dask)
     meta = {**metadata(), "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "sweep_runs": len(specs)}
     try:
+        out.mkdir(parents=True, exist_ok=True)
         with session(out / "runs", reuse_failed=reuse_failed, executor=executor) as s, \
                 tqdm(total=len(specs), desc="sweep", unit="run", dynamic_ncols=True, disable=not progress) as bar:
             s.study = "sweep"
