@@ -64,11 +64,7 @@ def _methods(cfg: dict) -> list[dict]:
     from lungbench.contract import registry
     from lungbench.harness.studies import load_config
 
-    from lungbench.harness.bench import check_config_methods
-
-    accuracy = dict(load_config("accuracy", smoke=False))
-    check_config_methods("accuracy", accuracy)  # its entries as tables, whichever form the config uses
-    chosen = accuracy["methods"]
+    chosen = load_config("accuracy", smoke=False)["methods"]
     named = {e["method"] for e in chosen} | {e["method"] for e in cfg["references"]}
     return chosen + [{"method": name, "params": {}} for name in sorted(registry.available()) if name not in named]
 

@@ -109,7 +109,7 @@ def deform(mesh: str, method: str, params: dict | None = None, scenario: str = "
     scenarios.get(scenario)
     method, params = one_configuration(method, params)  # "name[key=value;...]" as well as params
     registry.create(method, **params)
-    spec = RunSpec(mesh, method, dict(params or {}), scenario, {}, sched, units=units, prepare_repeats=prepare_repeats)
+    spec = RunSpec(mesh, method, dict(params), scenario, {}, sched, units=units, prepare_repeats=prepare_repeats)
     frames = []
     record = execute(spec, on_frame=lambda k, positions, row: frames.append(np.array(positions, dtype=float)))
     return Deformation(frames, _typed(pd.DataFrame(record["frames"])), record["summary"])

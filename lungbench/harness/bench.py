@@ -22,7 +22,7 @@ from lungbench.harness import studies
 from lungbench.harness.report import by_run, write_report
 from lungbench.harness.runner import session
 from lungbench.harness.steps import cached_study
-from lungbench.harness.studies import experiment, gpu_experiments, load_config
+from lungbench.harness.studies import check_config_methods, experiment, gpu_experiments, load_config
 from lungbench.harness.sysinfo import gpu_name, metadata
 
 #: studies whose rows are timings that parallel runs would disturb: serial unless asked
@@ -95,8 +95,9 @@ def study_configs(names, smoke: bool, user: dict | None = None) -> dict:
     configs = {}
     for n in names:
         cfg = load_config(n, smoke)
-        if n in user:
+        if n in user:  # the user's methods list is checked and made tables like the shipped one
             cfg = validated(user[n], cfg, f"config [{n}]", smoke=smoke)
+            check_config_methods(n, cfg)
         configs[n] = cfg
     return configs
 
@@ -119,35 +120,6 @@ def config_meshes(cfg, where: str = ""):
                 yield path, f"phantom:{n}", True
         elif isinstance(value, (dict, list)):
             yield from config_meshes(value, path)
-
-
-def check_config_methods(study: str, cfg: dict) -> None:
-    """The study's ``methods`` list, each entry a table (``method`` and optional ``params``) or
-    the text ``name`` / ``name[key=value;...]``, made tables in place; an entry that is neither,
-    an unknown method (a plugin's included) or a bad parameter is refused with the key that
-    names it. (``references`` are not checked here: one this version cannot make is its study's
-    row saying why.)"""
-    entries = cfg.get("methods")
-    if not isinstance(entries, list):
-        return
-    from lungbench.contract import registry
-    from lungbench.harness.sweep import one_configuration
-
-    tables = []
-    for k, entry in enumerate(entries):
-        try:
-            if isinstance(entry, str):
-                name, params = one_configuration(entry)
-                entry = {"method": name, "params": params}
-            if not (isinstance(entry, dict) and isinstance(entry.get("method"), str)
-                    and isinstance(entry.get("params", {}), dict)):
-                raise UserError(f"{entry!r} is not a method; give {{ method = \"name\", params = {{ key = value }} }} "
-                                "or \"name[key=value]\"")
-            registry.create(entry["method"], **entry.get("params", {}))
-        except UserError as exc:
-            raise ConfigError(f"config {study}.methods[{k}]: {exc}") from None
-        tables.append({"params": {}, **entry})
-    cfg["methods"] = tables
 
 
 def check_config_meshes(study: str, cfg: dict) -> None:
@@ -184,8 +156,7 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
             raise UserError(f"none of {', '.join(names)} has a GPU part; GPU experiments: {', '.join(gpu_experiments())}")
         require_cuda()
     configs = study_configs(modules, smoke, user_config)
-    for name in modules:  # a study's method or mesh that cannot load is refused now, not after other studies ran
-        check_config_methods(name, configs[name])
+    for name in modules:  # a study's mesh that cannot load is refused now, not after other studies ran
         check_config_meshes(name, configs[name])
     # the steps (which check the configs) and the Dask cluster before anything is written: a
     # refusal leaves --out as it was
@@ -302,9 +273,7 @@ def method_cases(smoke: bool = True) -> list[tuple[str, dict]]:
     for name in studies.names():
         module = experiment(name)
         if hasattr(module, "method_cases"):
-            cfg = dict(load_config(name, smoke))
-            check_config_methods(name, cfg)  # its methods as tables, whichever form the config uses
-            cases += module.method_cases(cfg)
+            cases += module.method_cases(load_config(name, smoke))
     unique = {}
     for method, params in cases:
         unique.setdefault(registry.create(method, **params).label, (method, params))

@@ -13,7 +13,7 @@ import inspect
 from types import ModuleType
 
 from lungbench.core.config import builtin_config, validated
-from lungbench.core.errors import UserError
+from lungbench.core.errors import ConfigError, UserError
 from lungbench.core.registry import Registry
 
 _REQUIRED = ("NAME", "TITLE", "DEFAULTS", "steps", "run", "report")
@@ -51,5 +51,39 @@ def gpu_experiments() -> tuple[str, ...]:
 
 
 def load_config(name: str, smoke: bool) -> dict:
+    """The shipped ``configs/<name>.toml``, validated against the study's defaults, its
+    ``methods`` list made tables (:func:`check_config_methods`)."""
     module = experiment(name)
-    return validated(builtin_config(name), module.DEFAULTS, f"configs/{name}.toml", smoke=smoke)
+    cfg = validated(builtin_config(name), module.DEFAULTS, f"configs/{name}.toml", smoke=smoke)
+    check_config_methods(name, cfg)
+    return cfg
+
+
+def check_config_methods(study: str, cfg: dict) -> None:
+    """The study's ``methods`` list, each entry a table (``method`` and optional ``params``) or
+    the text ``name`` / ``name[key=value;...]``, made tables in place; an entry that is neither,
+    an unknown method (a plugin's included) or a bad parameter is refused with the key that
+    names it. (``references`` are not checked here: one this version cannot make is its study's
+    row saying why.)"""
+    entries = cfg.get("methods")
+    if not isinstance(entries, list):
+        return
+    from lungbench.contract import registry
+    from lungbench.harness.sweep import one_configuration
+
+    tables = []
+    for k, entry in enumerate(entries):
+        try:
+            if isinstance(entry, str):
+                name, params = one_configuration(entry)
+                entry = {"method": name, "params": params}
+            if not (isinstance(entry, dict) and isinstance(entry.get("method"), str)
+                    and isinstance(entry.get("params", {}), dict)):
+                raise UserError(f"{entry!r} is not a method; give {{ method = \"name\", params = {{ key = value }} }} "
+                                "or \"name[key=value]\"")
+            registry.create(entry["method"], **entry.get("params", {}))
+        except UserError as exc:
+            raise ConfigError(f"config {study}.methods[{k}]: {exc}") from None
+        tables.append({"params": {}, **entry})
+    cfg["methods"] = tables
+
