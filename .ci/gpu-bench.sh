@@ -8,11 +8,15 @@ set -u
 : "${OUT:?set OUT to the folder the results go to}"
 TESTS_S=${TESTS_S:-0}; BENCH_S=${BENCH_S:-540}
 cd "$(dirname "$0")/.."
-{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; nproc; date -u; } > "$OUT/card.txt" 2>&1
+{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; nproc; date -u
+  # Warp's own view, warnings shown (lungbench silences them; a driver too old for the wheel says so here)
+  LUNGBENCH_WARP_LOG=warning "${PYTHON:-python}" -c "import warp as wp; wp.init(); print('warp', wp.__version__, 'cuda', wp.is_cuda_available())"
+  "${PYTHON:-python}" -c "import cupy; print('cupy', cupy.__version__, 'runtime', cupy.cuda.runtime.runtimeGetVersion())"
+} > "$OUT/card.txt" 2>&1
 echo "TESTS_S=$TESTS_S BENCH_S=$BENCH_S BENCH_ARGS=${BENCH_ARGS:-}; started $(date -u)" > "$OUT/applied.txt"
-if [ "$TESTS_S" -gt 0 ]; then  # the CUDA tests of xpbd and the device AMG (Warp cpu ones skip without its compiler)
-  timeout "$TESTS_S" "${PYTHON:-python}" -m pytest -q -p no:cacheprovider tests/test_xpbd.py tests/test_csr_cupy.py 2>&1 \
-    | tail -15 > "$OUT/tests.txt"
+if [ "$TESTS_S" -gt 0 ]; then  # the CUDA tests of the device AMG, then xpbd's, whose first use compiles Newton's kernels
+  timeout "$TESTS_S" "${PYTHON:-python}" -m pytest -v -p no:cacheprovider tests/test_csr_cupy.py tests/test_xpbd.py 2>&1 \
+    | grep -E "PASSED|FAILED|ERROR|SKIPPED|passed|failed|Error" | tail -60 > "$OUT/tests.txt"
 fi
 echo "bench from $(date -u)" >> "$OUT/applied.txt"
 pack() { [ -d results/gpu ] && tar czf "$OUT/gpu.tgz.tmp" --exclude=gpu/runs -C results gpu && mv "$OUT/gpu.tgz.tmp" "$OUT/gpu.tgz"; }

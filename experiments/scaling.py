@@ -216,7 +216,8 @@ def _solve_rows(cfg, progress, out: Path) -> list[dict]:
         for where, solver in [(gpu, "jacobi"), (gpu, "parallel"), (gpu, "cg"), ("host", "cg")]:
             key = (where, solver)
             row = {"n_vertices": mesh.n_vertices, "rho": rho, "one_minus_rho": 1 - rho, "device": where, "solver": solver,
-                   "physical_rho": rho == physical, "timed": "solve only"}
+                   "physical_rho": rho == physical, "timed": "solve only",
+                   "checked_every": southwell_warp.checked_every(solver, where)}
             if key in last:  # iterations grow like 1/(1-ρ) (jacobi, parallel) or 1/√(1-ρ) (cg)
                 seconds, gap = last[key]
                 predicted[key] = seconds * (gap / (1.0 - rho)) ** (0.5 if solver == "cg" else 1.0)
@@ -448,8 +449,8 @@ def _solve_section(solve, figures: Path, card: str) -> list[str]:
     shown["iterations"] = s.iterations.astype("Int64")
     if "reason" in shown:
         shown["reason"] = shown.reason.fillna("")
-    cols = [c for c in ("rho", "one_minus_rho", "physical_rho", "device", "solver", "status", "iterations", "ms",
-                        "residual", "reason") if c in shown]
+    cols = [c for c in ("rho", "one_minus_rho", "physical_rho", "device", "solver", "status", "iterations",
+                        "checked_every", "ms", "residual", "reason") if c in shown]
     lines = ["### The shot solve on the GPU (tol = max unshot / f)", "",
              shown[cols].to_markdown(index=False, floatfmt=".4g"),
              "", _solve_plot(s, figures, card), ""]
@@ -462,6 +463,11 @@ def _solve_section(solve, figures: Path, card: str) -> list[str]:
                   "Jacobi and Parallel Southwell need iterations growing like 1/(1−ρ), CG like 1/√(1−ρ); a "
                   "solver whose time at a smaller ρ predicts more than `solve_max_seconds` is skipped.", ""]
         by = {r.solver: r for r in first.itertuples() if r.device != "host"}
+        every = s.checked_every.max() if "checked_every" in s else 1
+        if every > 1:
+            lines += [f"On the GPU, Jacobi and Parallel Southwell check convergence every {int(every)} steps (one "
+                      f"captured graph between checks; a check waits for the device), so their counts and times "
+                      f"may include up to {int(every) - 1} steps past convergence (`checked_every`).", ""]
         if "jacobi" in by and "parallel" in by:
             j, q = by["jacobi"], by["parallel"]
             lines += [f"Parallel Southwell does {q.work / j.work:.2f}× Jacobi's work (edge visits) but needs "

@@ -36,8 +36,9 @@ DEFAULTS = {
 
 
 #: the device AMG's two forms of a cycle step (``kernels`` column): CuPy's sparse product and
-#: array operations (the form of the first GPU run), or one fused CSR kernel (run second: a
-#: fault of the new kernels cannot take the measured form's rows with it)
+#: array operations (the form of the first GPU run), or one fused CSR kernel (run last, and only
+#: once they have passed a check in a separate process: a kernel fault poisons the process's
+#: CUDA context, and would take every later row with it)
 KERNELS = ("cupy", "fused")
 
 
@@ -103,22 +104,8 @@ def _gpu_rows(cfg: dict, n: int, last_cg: dict) -> list[dict]:
     rows = []
     for rho_kind in ("fixed", "physical"):
         mesh, strain, rho, E, K, t = _system(n, rho_kind, cfg)
-        t0 = time.perf_counter()
-        hierarchy = amg.AmgHierarchy(K, device=device)
-        setup = time.perf_counter() - t0
-        for kernels in KERNELS:  # CuPy's product and array operations and the fused cycle steps, side by side
-            for cycle in amg.CYCLES:
-                row = dict(cycle=cycle, kernels=kernels, setup_s=setup, levels=hierarchy.n_levels)
-                try:
-                    form = hierarchy.with_fused(kernels == "fused")
-                    amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)  # warm-up: CuPy compiles on first use
-                    r = amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)
-                except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
-                    rows.append(_row(n, rho_kind, rho, device, "amg", status="failed", reason=f"{type(exc).__name__}: {exc}",
-                                     **row))
-                    continue
-                rows.append(_row(n, rho_kind, rho, device, "amg", status="ok", iterations=r.iterations,
-                                 seconds=r.seconds, residual=r.residual, **row))
+        # the baselines first, then CuPy's cycle, then the fused one: what runs later can only
+        # take rows after it with it
         for solver in ("warp_cg", "cupy_cg"):
             predicted = last_cg.get((solver, rho_kind), 0.0) * 4.0  # the next size is about 4x larger
             if predicted > cfg["gpu_cg_max_seconds"]:
@@ -134,7 +121,36 @@ def _gpu_rows(cfg: dict, n: int, last_cg: dict) -> list[dict]:
             last_cg[solver, rho_kind] = seconds
             rows.append(_row(n, rho_kind, rho, device, solver, status="ok", iterations=iterations, setup_s=0.0,
                              seconds=seconds, residual=residual))
+        t0 = time.perf_counter()
+        hierarchy = amg.AmgHierarchy(K, device=device)
+        setup = time.perf_counter() - t0
+        for kernels in KERNELS:  # CuPy's product and array operations and the fused cycle steps, side by side
+            for cycle in amg.CYCLES:
+                row = dict(cycle=cycle, kernels=kernels, setup_s=setup, levels=hierarchy.n_levels)
+                unchecked = _fused_check_failed() if kernels == "fused" else None
+                if unchecked:
+                    rows.append(_row(n, rho_kind, rho, device, "amg", status="skipped", reason=unchecked, **row))
+                    continue
+                try:
+                    form = hierarchy.with_fused(kernels == "fused")
+                    amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)  # warm-up: CuPy compiles on first use
+                    r = amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)
+                except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
+                    rows.append(_row(n, rho_kind, rho, device, "amg", status="failed", reason=f"{type(exc).__name__}: {exc}",
+                                     **row))
+                    continue
+                rows.append(_row(n, rho_kind, rho, device, "amg", status="ok", iterations=r.iterations,
+                                 seconds=r.seconds, residual=r.residual, **row))
     return rows
+
+
+@functools.lru_cache(maxsize=1)
+def _fused_check_failed() -> str | None:
+    """Why the fused kernels are not run (their check in a separate process failed), or None:
+    a kernel fault would end every later GPU measurement of this process."""
+    from lungbench.numerics.kernels import csr_cupy
+
+    return csr_cupy.check_in_child()
 
 
 def _cupy_cg(K, t, E, tol: float) -> tuple[int, float, float]:

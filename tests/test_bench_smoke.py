@@ -48,6 +48,12 @@ def test_scaling_gpu_part_runs_on_the_warp_cpu_device(tmp_path, monkeypatch):
     solve = read_table(tmp_path / "solve.csv")
     assert set(solve.status) == {"ok"} and (solve.residual <= cfg["solve_tol"]).all()
     assert len(solve) == 4 * 3  # 2 rhos + the physical one, 4 solvers each
+    # the cpu device checks convergence after every step; CUDA between graph replays
+    assert (solve.checked_every == 1).all()
+    from lungbench.numerics.kernels.southwell_warp import CHECK_EVERY_CUDA, checked_every
+
+    assert checked_every("jacobi", "cuda:0") == checked_every("parallel", "cuda") == CHECK_EVERY_CUDA > 1
+    assert checked_every("cg", "cuda:0") == 1
     kernel = read_table(tmp_path / "kernel.csv")
     assert list(kernel.n_vertices) == [255, 1000]
     assert (kernel.nurbs_lattice_s > 0).all() and (kernel.substeps_per_s > 0).all()  # the rivals' kernels

@@ -58,3 +58,22 @@ def test_the_fused_csr_source_compiles_for_cuda(tmp_path):
     assert done.returncode == 0, done.stderr
     ptx = (tmp_path / "csr.ptx").read_text()
     assert ".entry csr_fused(" in ptx and ".entry csr_fused_warp(" in ptx
+
+
+def test_the_fused_kernels_check_runs_in_a_child_process_and_says_why_it_failed():
+    """shot_solve runs the fused kernels only after this check (a kernel fault would poison its
+    own process): with CuPy and a card it passes; without, it names what is missing."""
+    from lungbench.numerics.kernels import csr_cupy
+
+    try:
+        import cupy as cp
+
+        has_device = cp.cuda.runtime.getDeviceCount() > 0
+    except Exception:  # noqa: BLE001 - no CuPy, or no driver
+        has_device = False
+    reason = csr_cupy.check_in_child()
+    if has_device:
+        assert reason is None
+    else:
+        assert reason.startswith("the fused CSR kernels failed their check in a separate process: ")
+        assert "cupy" in reason.lower() or "cuda" in reason.lower()

@@ -48,3 +48,19 @@ def test_each_gpu_study_names_the_card_of_its_own_run(tmp_path):
     assert "physical ρ (1 − ρ = 1.6e-05) on Card B: AMG-CG, V-cycle, 30.0 ms" in text
     assert "warp cg 660.0 ms (22.0× AMG)" in text  # the same run's CGs against the fused form
     assert "AMG-CG, V-cycle (CuPy's operations), 90.0 ms" in text and "warp cg 660.0 ms (7.3× AMG)" in text
+
+
+def test_the_gpu_solve_table_says_jacobi_counts_are_checked_in_batches(tmp_path):
+    """On CUDA, Jacobi and Parallel Southwell check convergence between graph replays: the table
+    shows how often, and the text says the counts may run past convergence by that much."""
+    from lungbench.experiments import scaling
+
+    rows = pd.DataFrame([{"n_vertices": 3_000_000, "rho": 0.9, "one_minus_rho": 0.1, "physical_rho": False,
+                          "device": "cuda:0", "solver": solver, "status": "ok", "iterations": its, "work": its * 7,
+                          "seconds": 0.02, "residual": 5e-7, "timed": "solve only", "checked_every": every}
+                         for solver, its, every in (("jacobi", 144, 16), ("parallel", 2736, 16), ("cg", 40, 1))])
+    text = "\n".join(scaling._solve_section(rows, tmp_path, "Card A"))
+    assert "checked_every" in text.split("\n")[2]  # the table's header
+    assert "check convergence every 16 steps" in text and "up to 15 steps past convergence" in text
+    text = "\n".join(scaling._solve_section(rows.assign(checked_every=1), tmp_path, "Card A"))
+    assert "past convergence" not in text

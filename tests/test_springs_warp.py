@@ -68,3 +68,37 @@ def test_substep_timing_restores_the_state(phantom, device):
     before = dev.x[0].numpy().copy()
     assert dev.seconds_per_substep(substeps=4, repeats=2) > 0
     assert np.array_equal(dev.x[0].numpy(), before)
+
+
+def test_a_frame_splits_into_power_of_two_blocks():
+    """The CUDA graphs a frame replays: blocks of GRAPH_BLOCK, then the powers of two of the rest."""
+    from lungbench.numerics.kernels.springs_warp import GRAPH_BLOCK
+
+    blocks = DeviceSprings._blocks
+    assert blocks(None, 166) == [128, 32, 4, 2]
+    assert blocks(None, 1) == [1] and blocks(None, 0) == []
+    for n in (3, 255, GRAPH_BLOCK, 2 * GRAPH_BLOCK + 7, 148_567):
+        got = blocks(None, n)
+        assert sum(got) == n and all(b <= GRAPH_BLOCK and b & (b - 1) == 0 for b in got)
+        assert len(set(got) - {GRAPH_BLOCK}) == len([b for b in got if b != GRAPH_BLOCK])  # each below once
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_frame_of_blocks_gives_the_same_bits_as_one_run_of_substeps(phantom, device):
+    """What the CUDA path replays (one block after another, each ending in the first buffer) is
+    the same computation as the substeps run straight through: the controller's substep counter
+    lives on the device, so the split changes nothing."""
+    mesh = phantom("phantom:255")
+    runs = []
+    for split in (False, True):
+        m = registry.create("mass_spring", structure="surface", backend="warp", device=device)
+        m.prepare(mesh, scenarios.get("upright"))
+        if split:  # the blocks run as plain launches, so the cpu device checks the split itself
+            d = m.device_system
+            d.launch_frame = lambda n, d=d: [d._frame_body(block) for block in d._blocks(n)]
+        runs.append([m.frame(mesh.volume + dv * 1000.0).copy() for dv in (30.0, 80.0)])
+        runs[-1].append(m.substeps_done)
+    assert runs[1][-1] > 2 * 3  # several blocks a frame
+    assert np.abs(runs[0][1] - mesh.vertices).max() > 0.1  # it moved
+    for a, b in zip(runs[0][:-1], runs[1][:-1]):
+        assert np.array_equal(a, b)

@@ -23,7 +23,7 @@ from lungbench.harness.report import by_run, write_report
 from lungbench.harness.runner import session
 from lungbench.harness.steps import cached_study
 from lungbench.harness.studies import check_config_methods, experiment, gpu_experiments, load_config
-from lungbench.harness.sysinfo import gpu_name, metadata
+from lungbench.harness.sysinfo import GPU_PACKAGES, gpu_name, metadata, package_version
 
 #: studies whose rows are timings that parallel runs would disturb: serial unless asked
 TIMING_SENSITIVE = ("scaling", "paper_claims", "convergence")
@@ -183,7 +183,7 @@ def run_bench(out: Path, smoke: bool = False, only: str | None = None, gpu: bool
             meta["other_studies_from"] = (next(iter(others.values())) if len(set(others.values())) == 1
                                           else by_run(others))
         if gpu:
-            meta.update(gpu=gpu_name(), gpu_run=True)
+            meta.update(gpu=gpu_name(), gpu_run=True, **{pkg: package_version(pkg) for pkg in GPU_PACKAGES})
         else:
             meta["studies_from"] = made
         if user_config:

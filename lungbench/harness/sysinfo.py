@@ -7,7 +7,10 @@ import subprocess
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-PACKAGES = ("numpy", "scipy", "warp-lang", "meshio", "pandas", "matplotlib", "scikit-fem", "geomdl", "pyamg", "tetgen")
+PACKAGES = ("numpy", "scipy", "warp-lang", "meshio", "pandas", "matplotlib", "scikit-fem", "geomdl", "pyamg", "tetgen",
+            "newton", "libigl")
+#: recorded in GPU runs only (importing it takes a second): CuPy runs the device AMG and fem's solve
+GPU_PACKAGES = ("cupy",)
 
 
 def _cpu_model() -> str:
@@ -47,10 +50,10 @@ def gpu_name() -> str:
 
 
 #: import names where they differ from the distribution names
-MODULES = {"warp-lang": "warp", "scikit-fem": "skfem"}
+MODULES = {"warp-lang": "warp", "scikit-fem": "skfem", "libigl": "igl"}
 
 
-def _version(pkg: str) -> str:
+def package_version(pkg: str) -> str:
     """The installed version of ``pkg``; from the module's ``__version__`` when the package sits on
     the path without its metadata (the offline GPU machine), else ""."""
     try:
@@ -77,5 +80,5 @@ def metadata() -> dict:
         "cpu_count": os.cpu_count() or 0,
     }
     for pkg in PACKAGES:
-        info[pkg] = _version(pkg)
+        info[pkg] = package_version(pkg)
     return info

@@ -97,11 +97,14 @@ class SoftBody:
         # a continuum, not grains: no particle-particle contact (no hash grid, no contact sweeps)
         self.model.particle_grid = None
         self.model.particle_max_radius = 0.0
+        # the solvers add their corrections with atomics, whose order a GPU does not keep from run
+        # to run: RUN_TO_RUN makes a CUDA run repeat bit for bit, as the cpu device's serial one does
+        same_bits = wp.DeterministicMode.RUN_TO_RUN
         if solver == "vbd":
-            self.solver = newton.solvers.SolverVBD(self.model, iterations=int(iterations))
+            self.solver = newton.solvers.SolverVBD(self.model, iterations=int(iterations), deterministic=same_bits)
         else:
             self.solver = newton.solvers.SolverXPBD(self.model, iterations=int(iterations),
-                                                    soft_body_relaxation=float(relaxation))
+                                                    soft_body_relaxation=float(relaxation), deterministic=same_bits)
         self.states = [self.model.state(), self.model.state()]
         self.control = self.model.control()
         self.mass = self.model.particle_mass.numpy().astype(float)

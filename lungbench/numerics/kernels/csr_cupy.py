@@ -50,16 +50,55 @@ THREADS = 256
 WARP_ROW_MIN_MEAN = 12.0
 #: the two ways of summing a row: a thread a row, a warp a row
 KERNELS = ("thread", "warp")
-_MODULE = None
+_FUNCTIONS: dict = {}  # kind -> compiled kernel (CuPy builds a new one on every get_function)
 
 
 def _kernel(kind: str):
-    global _MODULE
-    if _MODULE is None:
+    if kind not in _FUNCTIONS:
         import cupy as cp
 
-        _MODULE = cp.RawModule(code=_SOURCE)
-    return _MODULE.get_function("csr_fused" if kind == "thread" else "csr_fused_warp")
+        module = cp.RawModule(code=_SOURCE)
+        _FUNCTIONS.update(thread=module.get_function("csr_fused"), warp=module.get_function("csr_fused_warp"))
+    return _FUNCTIONS[kind]
+
+
+def check_in_child(timeout_s: float = 120.0) -> str | None:
+    """None when every fused step agrees with SciPy, checked in a separate Python process; else
+    the reason. A kernel fault on a GPU (an illegal address) poisons the CUDA context of its
+    process for good, so a caller about to time these kernels beside other GPU work checks them
+    here first and keeps its own process clean."""
+    import subprocess
+    import sys
+
+    try:
+        done = subprocess.run([sys.executable, "-m", __name__], capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return f"the fused CSR kernels' check took over {timeout_s:g} s"
+    if done.returncode == 0:
+        return None
+    lines = (done.stderr or done.stdout).strip().splitlines()
+    return f"the fused CSR kernels failed their check in a separate process: {lines[-1] if lines else done.returncode}"
+
+
+def _check() -> None:
+    """Each fused step of each kernel against SciPy, on random matrices (``python -m``)."""
+    import cupy as cp
+    import numpy as np
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(0)
+    for shape, density in (((3000, 3000), 0.003), ((500, 4000), 0.02), ((4000, 500), 0.01)):
+        M = sp.random(*shape, density=density, random_state=rng, format="csr")
+        x, b, w = rng.normal(size=shape[1]), rng.normal(size=shape[0]), rng.normal(size=shape[0])
+        xd, bd, wd = cp.asarray(x), cp.asarray(b), cp.asarray(w)
+        for kind in KERNELS:
+            F = FusedCsr(M, kernel=kind)
+            checks = [(F @ xd, M @ x), (F.residual(xd, bd), b - M @ x), (F.add_product(bd, xd), b + M @ x)]
+            if shape[0] == shape[1]:
+                checks.append((F.sweep(xd, bd, wd), x + w * (b - M @ x)))
+            for got, want in checks:
+                np.testing.assert_allclose(cp.asnumpy(got), want, rtol=1e-12, atol=1e-12)
+    cp.cuda.Device().synchronize()
 
 
 class FusedCsr:
@@ -128,3 +167,7 @@ class FusedCsr:
     def add_product(self, base, x):
         """``base + A x``."""
         return self._launch(ADD_PRODUCT, x, base)
+
+
+if __name__ == "__main__":
+    _check()

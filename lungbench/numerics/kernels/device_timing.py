@@ -35,9 +35,10 @@ def median_seconds_per_frame(run_loop, device: str, frames: int, repeats: int) -
     for _ in range(repeats):
         if is_cuda:
             start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
-            wp.record_event(start)
+            stream = wp.get_stream(device)  # the launches' stream (the default device's may differ)
+            stream.record_event(start)
             run_loop()
-            wp.record_event(end)
+            stream.record_event(end)
             samples.append(wp.get_event_elapsed_time(start, end) / 1e3)
         else:
             t0 = time.perf_counter()

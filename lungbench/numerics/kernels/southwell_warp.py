@@ -37,6 +37,12 @@ wp = warp()
 CHECK_EVERY_CUDA = 16
 
 
+def checked_every(solver: str, device: str) -> int:
+    """Steps between convergence checks of ``solver`` on ``device``: a count (and its time) may
+    run up to this minus one step past convergence (Warp's CG checks every iteration)."""
+    return CHECK_EVERY_CUDA if solver in ("jacobi", "parallel") and str(device).startswith("cuda") else 1
+
+
 # ---- per-frame update -------------------------------------------------------------------------
 @wp.kernel
 def update_flat(rest: wp.array(dtype=wp.vec4f), velocity: wp.array(dtype=wp.vec4f), s: wp.array(dtype=wp.float32),

@@ -13,8 +13,9 @@ Per substep (float64, as the NumPy path :meth:`lungbench.numerics.springs.MassSp
    evaluated from both ends, which costs twice the flops and no scatter), adds the tether and
    the viscous term and takes the symplectic Euler step into the other buffer.
 
-A frame with an odd number of substeps ends with one copy back, so the state always ends in the
-first buffer and one captured graph serves every frame of the same substep count. The device
+A block with an odd number of substeps ends with one copy back, so the state always ends in the
+first buffer. On CUDA a frame is a few replays of captured blocks (powers of two of substeps, up
+to ``GRAPH_BLOCK``), so the adaptive step's changing count captures nothing new. The device
 :class:`DeviceSprings` is built from a :class:`~lungbench.numerics.springs.MassSpring`; on
 Warp's ``cpu`` device the same launches run without graphs (CI tests them against NumPy).
 """
@@ -28,6 +29,8 @@ wp = warp()
 
 #: terms summed by one thread of a reduction level
 CHUNK = wp.constant(64)
+#: the largest number of substeps in one captured CUDA graph (about six launches each)
+GRAPH_BLOCK = 256
 
 # controller state, a float64 array: inputs set by the host each frame, state carried on the device
 START, TARGET, STEP, STEPS, INTEGRAL, PRESSURE, REST_VOLUME, COMPLIANCE, DT, TAU_I, OMEGA_B = range(11)
@@ -178,17 +181,27 @@ class DeviceSprings:
             wp.copy(self.x[0], self.x[1])
             wp.copy(self.v[0], self.v[1])
 
+    def _blocks(self, substeps: int) -> list[int]:
+        """``substeps`` as graph blocks: as many of :data:`GRAPH_BLOCK` as fit, then the powers of
+        two of the rest (``166 → [128, 32, 4, 2]``)."""
+        whole, rest = divmod(int(substeps), GRAPH_BLOCK)
+        return [GRAPH_BLOCK] * whole + [1 << b for b in reversed(range(rest.bit_length())) if rest >> b & 1]
+
     def launch_frame(self, substeps: int) -> None:
-        """``substeps`` substeps from buffer 0 back into it: one graph replay on CUDA."""
+        """``substeps`` substeps from buffer 0 back into it. On CUDA, a few graph replays: one
+        graph a block of substeps (a power of two up to :data:`GRAPH_BLOCK`, each ending in buffer
+        0), captured once, so a frame whose substep count differs from the last one captures
+        nothing new (the adaptive step changes it every frame)."""
         if not self.is_cuda:
             self._frame_body(substeps)
             return
-        if substeps not in self._graphs:
-            wp.load_module(device=self.device)
-            with wp.ScopedCapture(device=self.device) as capture:
-                self._frame_body(substeps)
-            self._graphs[substeps] = capture.graph
-        wp.capture_launch(self._graphs[substeps])
+        for block in self._blocks(substeps):
+            if block not in self._graphs:
+                wp.load_module(device=self.device)
+                with wp.ScopedCapture(device=self.device) as capture:
+                    self._frame_body(block)
+                self._graphs[block] = capture.graph
+            wp.capture_launch(self._graphs[block])
 
     def set_controller(self, start: float, target: float, substeps: int, integral: float, rest_volume: float,
                        compliance: float, dt: float, tau_i: float, omega_b: float) -> None:
