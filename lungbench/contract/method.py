@@ -30,8 +30,10 @@ _WARNED: set = set()  # (logger, mesh hash, words) already logged
 def warn_once(log: logging.Logger, method: str, mesh: Mesh, words: str) -> None:
     """Log ``words`` (nothing if empty) about ``mesh`` as ``method``'s warning, once per logger,
     mesh and words: a ladder or sweep that prepares the same mesh again does not repeat it."""
+    if not words:  # the usual case: no hash of the mesh (a third of a second at 3 M vertices)
+        return
     key = (log.name, mesh.content_hash, words)
-    if words and key not in _WARNED:
+    if key not in _WARNED:
         _WARNED.add(key)
         log.warning("%s on %s: %s", method, mesh.name, words)
 
