@@ -45,7 +45,9 @@ from lungbench.core.errors import NumericalFailure, UserError
 
 #: Jacobi smoothing weight relative to 1/λmax(D⁻¹K) (a standard choice for SA smoothers)
 SMOOTHER_OMEGA = 4.0 / 3.0
-#: the coarsest level is solved densely once it has at most this many unknowns
+#: the coarsest level is solved densely once it has at most this many blocks (pyamg's max_coarse
+#: divides the unknowns by the block size: 1 for the shot system; 6 on elasticity's coarse
+#: levels, an aggregate's six rigid-body modes, so its coarsest level has up to about 3 000 unknowns)
 MAX_COARSE = 500
 #: whether a device hierarchy fuses its cycle steps unless told (``fused=``): not until the fused
 #: kernels have run on a card (``shot_solve --gpu`` times both forms; tests/test_csr_cupy.py)
@@ -135,8 +137,8 @@ class AmgHierarchy:
             self.levels.append(level)
         coarse = ml.levels[-1].A.toarray()
         self.coarse_factor = sla.cho_factor(coarse, lower=True)
-        # on a device the coarsest solve is a dense product with the inverse (≤ MAX_COARSE²
-        # entries): no round trip to the host inside a V-cycle
+        # on a device the coarsest solve is a dense product with the inverse (≤ (6·MAX_COARSE)²
+        # entries, 72 MB): no round trip to the host inside a V-cycle
         self.coarse_inverse = (None if self.xp is np else
                                self.xp.asarray(sla.cho_solve(self.coarse_factor, np.eye(len(coarse)))))
         self.setup_s = time.perf_counter() - t0
