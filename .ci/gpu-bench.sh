@@ -9,8 +9,8 @@ set -u
 TESTS_S=${TESTS_S:-0}; BENCH_S=${BENCH_S:-540}
 cd "$(dirname "$0")/.."
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; nproc; date -u
-  # Warp's own view, warnings shown (lungbench silences them; a driver too old for the wheel says so here)
-  LUNGBENCH_WARP_LOG=warning "${PYTHON:-python}" -c "import warp as wp; wp.init(); print('warp', wp.__version__, 'cuda', wp.is_cuda_available())"
+  # Warp's own start-up, with its warnings (lungbench's runs silence them; a driver too old for the wheel says so here)
+  "${PYTHON:-python}" -c "import warp as wp; wp.init(); print('warp', wp.__version__, 'cuda', wp.is_cuda_available())"
   "${PYTHON:-python}" -c "import cupy; print('cupy', cupy.__version__, 'runtime', cupy.cuda.runtime.runtimeGetVersion())"
 } > "$OUT/card.txt" 2>&1
 echo "TESTS_S=$TESTS_S BENCH_S=$BENCH_S BENCH_ARGS=${BENCH_ARGS:-}; started $(date -u)" > "$OUT/applied.txt"

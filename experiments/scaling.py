@@ -30,7 +30,7 @@ DEFAULTS = {
     "gpu_runs": [],  # the same, for --gpu
     "kernel_frames": 100,  # frames in one timed CUDA graph
     "kernel_repeats": 20,
-    "substep_graph": 100,  # mass_spring substeps in one timed CUDA graph
+    "substep_graph": 256,  # mass_spring substeps in one timed frame (256: one captured graph)
     "substep_max_vertices": 1000000,
     # the kernel table adds no size that would take it past this (its time so far plus the last
     # size's, scaled by the size): the rest of the GPU part, the solve study and every method's
@@ -174,8 +174,9 @@ class _Stopwatch:
 def _rival_kernels(cfg, mesh, update_s: float, wall: _Stopwatch) -> dict:
     """The rivals' device kernels at this size, beside the ``southwell`` update of the same run:
     ``nurbs``' per-frame lattice evaluation (the grid and degree of its defaults) and one
-    ``mass_spring`` explicit substep of its surface network (a graph of ``substep_graph``
-    substeps; up to ``substep_max_vertices``, the network's build is host work)."""
+    ``mass_spring`` explicit substep of its surface network (a frame of ``substep_graph``
+    substeps, one captured graph at 256; up to ``substep_max_vertices``, the network's build is
+    host work)."""
     from lungbench.contract import registry
     from lungbench.numerics.kernels.springs_warp import DeviceSprings
     from lungbench.physiology import scenarios
@@ -463,11 +464,13 @@ def _solve_section(solve, figures: Path, card: str) -> list[str]:
                   "Jacobi and Parallel Southwell need iterations growing like 1/(1−ρ), CG like 1/√(1−ρ); a "
                   "solver whose time at a smaller ρ predicts more than `solve_max_seconds` is skipped.", ""]
         by = {r.solver: r for r in first.itertuples() if r.device != "host"}
-        every = s.checked_every.max() if "checked_every" in s else 1
-        if every > 1:
-            lines += [f"On the GPU, Jacobi and Parallel Southwell check convergence every {int(every)} steps (one "
-                      f"captured graph between checks; a check waits for the device), so their counts and times "
-                      f"may include up to {int(every) - 1} steps past convergence (`checked_every`).", ""]
+        if "checked_every" in s and (s.checked_every > 1).any():
+            batched = s[s.checked_every > 1].drop_duplicates("solver")
+            named = "; ".join(f"{r.solver} every {int(r.checked_every)}" for r in batched.itertuples())
+            lines += [f"Some solvers check convergence only every few steps ({named}: Jacobi and Parallel "
+                      "Southwell between replays of a captured graph, a check waiting for the device; Warp's CG "
+                      "by its `check_every`), so their counts and times may include that many steps, less one, "
+                      "past convergence (`checked_every`).", ""]
         if "jacobi" in by and "parallel" in by:
             j, q = by["jacobi"], by["parallel"]
             lines += [f"Parallel Southwell does {q.work / j.work:.2f}× Jacobi's work (edge visits) but needs "

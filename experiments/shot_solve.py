@@ -36,9 +36,10 @@ DEFAULTS = {
 
 
 #: the device AMG's two forms of a cycle step (``kernels`` column): CuPy's sparse product and
-#: array operations (the form of the first GPU run), or one fused CSR kernel (run last, and only
-#: once they have passed a check in a separate process: a kernel fault poisons the process's
-#: CUDA context, and would take every later row with it)
+#: array operations (the form of the first GPU run), or one fused CSR kernel (run after every
+#: other row of the study, every size kept with its hierarchy for it, and only once the kernels
+#: have passed a check in a separate process: a kernel fault poisons the process's CUDA context,
+#: and would take every later row with it)
 KERNELS = ("cupy", "fused")
 
 
@@ -96,7 +97,9 @@ def _cpu_rows(cfg: dict, n: int) -> list[dict]:
     return rows
 
 
-def _gpu_rows(cfg: dict, n: int, last_cg: dict) -> list[dict]:
+def _gpu_rows(cfg: dict, n: int, last_cg: dict, systems: dict) -> list[dict]:
+    """The CG baselines and AMG-CG with CuPy's operations at ``n`` vertices, both ρ; each system
+    and its hierarchy are kept in ``systems`` for :func:`_fused_rows`."""
     from lungbench.numerics import amg
     from lungbench.numerics.kernels import southwell_warp
 
@@ -104,43 +107,68 @@ def _gpu_rows(cfg: dict, n: int, last_cg: dict) -> list[dict]:
     rows = []
     for rho_kind in ("fixed", "physical"):
         mesh, strain, rho, E, K, t = _system(n, rho_kind, cfg)
-        # the baselines first, then CuPy's cycle, then the fused one: what runs later can only
-        # take rows after it with it
         for solver in ("warp_cg", "cupy_cg"):
             predicted = last_cg.get((solver, rho_kind), 0.0) * 4.0  # the next size is about 4x larger
             if predicted > cfg["gpu_cg_max_seconds"]:
                 rows.append(_row(n, rho_kind, rho, device, solver, status="skipped",
                                  reason=f"predicted over gpu_cg_max_seconds={cfg['gpu_cg_max_seconds']}"))
                 continue
-            if solver == "warp_cg":
-                southwell_warp.warm_up(device)
-                c = southwell_warp.solve("cg", mesh.adjacency, strain, rho, "normalized", cfg["tol"], device)
-                iterations, seconds, residual = c.iterations, c.seconds, c.residual
-            else:
-                iterations, seconds, residual = _cupy_cg(K, t, E, cfg["tol"])
+            try:
+                if solver == "warp_cg":
+                    southwell_warp.warm_up(device)
+                    c = southwell_warp.solve("cg", mesh.adjacency, strain, rho, "normalized", cfg["tol"], device)
+                    iterations, seconds, residual = c.iterations, c.seconds, c.residual
+                else:
+                    iterations, seconds, residual = _cupy_cg(K, t, E, cfg["tol"])
+            except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
+                rows.append(_row(n, rho_kind, rho, device, solver, status="failed", reason=f"{type(exc).__name__}: {exc}"))
+                continue
             last_cg[solver, rho_kind] = seconds
             rows.append(_row(n, rho_kind, rho, device, solver, status="ok", iterations=iterations, setup_s=0.0,
-                             seconds=seconds, residual=residual))
+                             seconds=seconds, residual=residual, checked_every=southwell_warp.checked_every(
+                                 "cg", device) if solver == "warp_cg" else 1))
         t0 = time.perf_counter()
         hierarchy = amg.AmgHierarchy(K, device=device)
         setup = time.perf_counter() - t0
-        for kernels in KERNELS:  # CuPy's product and array operations and the fused cycle steps, side by side
-            for cycle in amg.CYCLES:
-                row = dict(cycle=cycle, kernels=kernels, setup_s=setup, levels=hierarchy.n_levels)
-                unchecked = _fused_check_failed() if kernels == "fused" else None
-                if unchecked:
-                    rows.append(_row(n, rho_kind, rho, device, "amg", status="skipped", reason=unchecked, **row))
-                    continue
-                try:
-                    form = hierarchy.with_fused(kernels == "fused")
-                    amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)  # warm-up: CuPy compiles on first use
-                    r = amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)
-                except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
-                    rows.append(_row(n, rho_kind, rho, device, "amg", status="failed", reason=f"{type(exc).__name__}: {exc}",
-                                     **row))
-                    continue
-                rows.append(_row(n, rho_kind, rho, device, "amg", status="ok", iterations=r.iterations,
-                                 seconds=r.seconds, residual=r.residual, **row))
+        systems[n, rho_kind] = (rho, E, K, t, hierarchy, setup)
+        rows += _amg_rows(cfg, n, rho_kind, systems[n, rho_kind], "cupy")
+    return rows
+
+
+def _amg_rows(cfg: dict, n: int, rho_kind: str, system: tuple, kernels: str) -> list[dict]:
+    """AMG-CG with both cycles, in one device form (``kernels``), each failure a row."""
+    from lungbench.numerics import amg
+
+    rho, E, K, t, hierarchy, setup = system
+    rows = []
+    for cycle in amg.CYCLES:
+        row = dict(cycle=cycle, kernels=kernels, setup_s=setup, levels=hierarchy.n_levels)
+        try:
+            form = hierarchy.with_fused(kernels == "fused")
+            amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)  # warm-up: CuPy compiles on first use
+            r = amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)
+        except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
+            rows.append(_row(n, rho_kind, rho, cfg["device"], "amg", status="failed",
+                             reason=f"{type(exc).__name__}: {exc}", **row))
+            continue
+        rows.append(_row(n, rho_kind, rho, cfg["device"], "amg", status="ok", iterations=r.iterations,
+                         seconds=r.seconds, residual=r.residual, **row))
+    return rows
+
+
+def _fused_rows(cfg: dict, systems: dict) -> list[dict]:
+    """AMG-CG with the fused kernels, every size and ρ, after everything else of the study, and
+    only once the kernels have passed their check in a separate process."""
+    from lungbench.numerics import amg
+
+    reason = _fused_check_failed()
+    rows = []
+    for (n, rho_kind), system in systems.items():
+        if reason:
+            rows += [_row(n, rho_kind, system[0], cfg["device"], "amg", cycle=cycle, kernels="fused", status="skipped",
+                          reason=reason) for cycle in amg.CYCLES]
+        else:
+            rows += _amg_rows(cfg, n, rho_kind, system, "fused")
     return rows
 
 
@@ -183,15 +211,19 @@ def _cupy_cg(K, t, E, tol: float) -> tuple[int, float, float]:
 
 
 def run(cfg: dict, out: Path, progress=None, gpu: bool = False) -> None:
-    rows, last_cg = [], {}
+    rows, last_cg, systems = [], {}, {}
     name = "gpu.csv" if gpu else "ladder.csv"
     try:
         for n in cfg["gpu_sizes"] if gpu else cfg["sizes"]:
-            rows += _gpu_rows(cfg, n, last_cg) if gpu else _cpu_rows(cfg, n)
+            rows += _gpu_rows(cfg, n, last_cg, systems) if gpu else _cpu_rows(cfg, n)
             write_table(out / name, rows)  # saved as the rows arrive
             if progress is not None:
                 progress.update(1)
+        if gpu:  # the fused kernels last: a fault of theirs can take no other row of the study with it
+            rows += _fused_rows(cfg, systems)
+            write_table(out / name, rows)
     finally:
+        systems.clear()
         _mesh_and_strain.cache_clear()  # the largest mesh is not kept for the studies after this one
 
 

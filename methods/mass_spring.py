@@ -60,8 +60,8 @@ terms that execute: no spring-damping terms when ``spring_damping = 0``, no visc
 steps a frame (1 when 0), ``linear_solver`` direct (SuperLU) or cg (pyamg-preconditioned).
 
 **Backends.** ``backend = warp`` (explicit only) runs a frame's substeps on ``device`` (``cpu``
-or ``cuda:0``) as fused Warp kernels, the pressure controller included, one CUDA graph a frame
-(:mod:`lungbench.numerics.kernels.springs_warp`); the blow-up check then runs once at the end of
+or ``cuda:0``) as fused Warp kernels, the pressure controller included; on CUDA a frame replays a
+few graphs of substeps captured once (:mod:`lungbench.numerics.kernels.springs_warp`); the blow-up check then runs once at the end of
 each frame instead of every 64 substeps. The loaded-state step estimate stays on the host.
 """
 from __future__ import annotations
@@ -353,7 +353,8 @@ class MassSpringMethod(Method):
                                        f"(dt={dt:.3g} s, dt_stable={self.dt_stable:.3g} s)")
 
     def _advance_on_device(self, start, target_volume, substeps, dt, excursion, energy_limit):
-        """:meth:`_advance` as one device frame (one CUDA graph), checked for a blow-up at its end."""
+        """:meth:`_advance` as one device frame (replays of captured graphs on CUDA), checked for a
+        blow-up at its end."""
         self._p_integral, self._last_pressure = self.device_system.advance(
             start, target_volume, substeps, self._p_integral, rest_volume=self.rest_volume,
             compliance=self.compliance, dt=dt, tau_i=TAU_I, omega_b=self.breathing_omega)

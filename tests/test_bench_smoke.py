@@ -48,12 +48,15 @@ def test_scaling_gpu_part_runs_on_the_warp_cpu_device(tmp_path, monkeypatch):
     solve = read_table(tmp_path / "solve.csv")
     assert set(solve.status) == {"ok"} and (solve.residual <= cfg["solve_tol"]).all()
     assert len(solve) == 4 * 3  # 2 rhos + the physical one, 4 solvers each
-    # the cpu device checks convergence after every step; CUDA between graph replays
-    assert (solve.checked_every == 1).all()
-    from lungbench.numerics.kernels.southwell_warp import CHECK_EVERY_CUDA, checked_every
+    # Jacobi and Parallel Southwell check convergence after every step on the cpu device (between
+    # graph replays on CUDA); Warp's CG every CG_CHECK_EVERY iterations, so its counts are multiples
+    from lungbench.numerics.kernels.southwell_warp import CG_CHECK_EVERY, CHECK_EVERY_CUDA, checked_every
 
+    warp_cg = (solve.solver == "cg") & (solve.device != "host")
+    assert (solve.checked_every[~warp_cg] == 1).all() and (solve.checked_every[warp_cg] == CG_CHECK_EVERY).all()
+    assert (solve.iterations[warp_cg] % CG_CHECK_EVERY == 0).all()
     assert checked_every("jacobi", "cuda:0") == checked_every("parallel", "cuda") == CHECK_EVERY_CUDA > 1
-    assert checked_every("cg", "cuda:0") == 1
+    assert checked_every("cg", "cuda:0") == checked_every("cg", "cpu") == CG_CHECK_EVERY and checked_every("cg", "host") == 1
     kernel = read_table(tmp_path / "kernel.csv")
     assert list(kernel.n_vertices) == [255, 1000]
     assert (kernel.nurbs_lattice_s > 0).all() and (kernel.substeps_per_s > 0).all()  # the rivals' kernels

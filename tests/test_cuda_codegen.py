@@ -26,9 +26,7 @@ def _kernel_modules() -> list[str]:
 
 
 def _nvrtc_available() -> bool:
-    from warp._src import context
-
-    return getattr(context.runtime, "toolkit_version", None) is not None
+    return wp.get_cuda_toolkit_version() is not None
 
 
 def test_the_kernel_modules_are_found():

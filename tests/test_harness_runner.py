@@ -33,12 +33,17 @@ def test_labels_and_keys_do_not_depend_on_the_last_digits():
 def test_the_key_holds_versions_device_code_and_mesh(monkeypatch):
     spec = RunSpec("phantom:255", "southwell", {"solver": "direct"}, schedule=RAMP)
     contents = key_contents(spec)
-    assert set(contents["versions"]) == {"numpy", "scipy", "warp-lang", "scikit-fem"}
+    # the packages whose numbers the methods compute with (the rivals' libraries included)
+    assert set(contents["versions"]) == {"numpy", "scipy", "warp-lang", "scikit-fem", "pyamg", "tetgen", "newton",
+                                         "libigl"}
     assert contents["device"].startswith("cpu: ") and contents["code"] and contents["mesh"]
     before = run_key(spec)
     info = {**runner.metadata(), "scipy": "0.0.0-other"}
     monkeypatch.setattr(runner, "metadata", lambda: info)
-    assert run_key(spec) != before  # another scipy: another key
+    other_scipy = run_key(spec)
+    assert other_scipy != before  # another scipy: another key
+    monkeypatch.setattr(runner, "metadata", lambda: {**info, "newton": "0.0.0-other"})
+    assert run_key(spec) != other_scipy  # another newton (xpbd's engine): another key
     gpu = RunSpec("phantom:255", "southwell", {"backend": "warp", "device": "cuda:0"}, schedule=RAMP)
     assert key_contents(gpu)["device"].startswith("cuda:0: ")
 

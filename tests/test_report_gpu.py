@@ -58,9 +58,9 @@ def test_the_gpu_solve_table_says_jacobi_counts_are_checked_in_batches(tmp_path)
     rows = pd.DataFrame([{"n_vertices": 3_000_000, "rho": 0.9, "one_minus_rho": 0.1, "physical_rho": False,
                           "device": "cuda:0", "solver": solver, "status": "ok", "iterations": its, "work": its * 7,
                           "seconds": 0.02, "residual": 5e-7, "timed": "solve only", "checked_every": every}
-                         for solver, its, every in (("jacobi", 144, 16), ("parallel", 2736, 16), ("cg", 40, 1))])
+                         for solver, its, every in (("jacobi", 144, 16), ("parallel", 2736, 16), ("cg", 40, 10))])
     text = "\n".join(scaling._solve_section(rows, tmp_path, "Card A"))
     assert "checked_every" in text.split("\n")[2]  # the table's header
-    assert "check convergence every 16 steps" in text and "up to 15 steps past convergence" in text
+    assert "(jacobi every 16; parallel every 16; cg every 10: Jacobi" in text and "past convergence" in text
     text = "\n".join(scaling._solve_section(rows.assign(checked_every=1), tmp_path, "Card A"))
     assert "past convergence" not in text

@@ -1,5 +1,5 @@
-"""The Warp path of ``mass_spring`` (fused substep kernels, a CUDA graph a frame) against the
-NumPy step, on every available device (``cpu`` always)."""
+"""The Warp path of ``mass_spring`` (fused substep kernels; on CUDA a frame replays graphs of
+substeps) against the NumPy step, on every available device (``cpu`` always)."""
 import numpy as np
 import pytest
 
@@ -72,33 +72,37 @@ def test_substep_timing_restores_the_state(phantom, device):
 
 def test_a_frame_splits_into_power_of_two_blocks():
     """The CUDA graphs a frame replays: blocks of GRAPH_BLOCK, then the powers of two of the rest."""
-    from lungbench.numerics.kernels.springs_warp import GRAPH_BLOCK
+    from lungbench.numerics.kernels.springs_warp import GRAPH_BLOCK, frame_blocks
 
-    blocks = DeviceSprings._blocks
-    assert blocks(None, 166) == [128, 32, 4, 2]
-    assert blocks(None, 1) == [1] and blocks(None, 0) == []
+    assert frame_blocks(166) == [128, 32, 4, 2]
+    assert frame_blocks(1) == [1] and frame_blocks(0) == []
     for n in (3, 255, GRAPH_BLOCK, 2 * GRAPH_BLOCK + 7, 148_567):
-        got = blocks(None, n)
+        got = frame_blocks(n)
         assert sum(got) == n and all(b <= GRAPH_BLOCK and b & (b - 1) == 0 for b in got)
-        assert len(set(got) - {GRAPH_BLOCK}) == len([b for b in got if b != GRAPH_BLOCK])  # each below once
+        below = [b for b in got if b != GRAPH_BLOCK]
+        assert len(set(below)) == len(below)  # each smaller block at most once
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_a_frame_of_blocks_gives_the_same_bits_as_one_run_of_substeps(phantom, device):
-    """What the CUDA path replays (one block after another, each ending in the first buffer) is
-    the same computation as the substeps run straight through: the controller's substep counter
-    lives on the device, so the split changes nothing."""
+def test_frames_replayed_as_captured_blocks_give_the_same_bits(phantom, device):
+    """The CUDA path (each frame a few replays of graphs captured once, each block starting and
+    ending in the first buffer) is the same computation as the substeps launched straight
+    through: the controller's substep counter lives on the device, so the split changes no bit.
+    Warp captures graphs on its cpu device too, so CI runs the replays themselves."""
+    from lungbench.numerics.kernels.springs_warp import frame_blocks
+
     mesh = phantom("phantom:255")
-    runs = []
-    for split in (False, True):
+    runs, counts = [], []
+    for graphs in (False, True):
         m = registry.create("mass_spring", structure="surface", backend="warp", device=device)
         m.prepare(mesh, scenarios.get("upright"))
-        if split:  # the blocks run as plain launches, so the cpu device checks the split itself
-            d = m.device_system
-            d.launch_frame = lambda n, d=d: [d._frame_body(block) for block in d._blocks(n)]
+        d = m.device_system
+        d.use_graphs = graphs
+        launch = d.launch_frame
+        d.launch_frame = lambda n, launch=launch: (counts.append(n), launch(n))
         runs.append([m.frame(mesh.volume + dv * 1000.0).copy() for dv in (30.0, 80.0)])
-        runs[-1].append(m.substeps_done)
-    assert runs[1][-1] > 2 * 3  # several blocks a frame
+        assert d._graphs or not graphs  # (on CUDA they are captured when the system is built)
+    assert all(len(frame_blocks(n)) > 1 for n in counts) and any(n % 2 for n in counts)  # several blocks, one odd
     assert np.abs(runs[0][1] - mesh.vertices).max() > 0.1  # it moved
-    for a, b in zip(runs[0][:-1], runs[1][:-1]):
+    for a, b in zip(*runs):
         assert np.array_equal(a, b)

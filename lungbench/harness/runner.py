@@ -161,7 +161,7 @@ def code_hash(method_cls) -> str:
 
 
 #: the packages whose versions are part of every cache key
-KEY_PACKAGES = ("numpy", "scipy", "warp-lang", "scikit-fem")
+KEY_PACKAGES = ("numpy", "scipy", "warp-lang", "scikit-fem", "pyamg", "tetgen", "newton", "libigl")
 
 
 def run_device(spec: RunSpec) -> str:

@@ -50,7 +50,7 @@ THREADS = 256
 WARP_ROW_MIN_MEAN = 12.0
 #: the two ways of summing a row: a thread a row, a warp a row
 KERNELS = ("thread", "warp")
-_FUNCTIONS: dict = {}  # kind -> compiled kernel (CuPy builds a new one on every get_function)
+_FUNCTIONS: dict = {}  # kind -> kernel handle (get_function makes a new handle on every call)
 
 
 def _kernel(kind: str):
@@ -80,24 +80,44 @@ def check_in_child(timeout_s: float = 120.0) -> str | None:
     return f"the fused CSR kernels failed their check in a separate process: {lines[-1] if lines else done.returncode}"
 
 
-def _check() -> None:
-    """Each fused step of each kernel against SciPy, on random matrices (``python -m``)."""
-    import cupy as cp
+def _random_rows(rows: int, cols: int, per_row: int, rng):
+    """A CSR matrix of ``per_row`` random entries a row (unsorted columns, as CSR allows)."""
     import numpy as np
     import scipy.sparse as sp
 
+    indptr = np.arange(0, rows * per_row + 1, per_row, dtype=np.int32)
+    indices = rng.integers(0, cols, size=rows * per_row, dtype=np.int32)
+    return sp.csr_matrix((rng.normal(size=rows * per_row), indices, indptr), shape=(rows, cols))
+
+
+#: the check's matrices: the thread kernel's short rows and the warp kernel's long ones, small and
+#: at the size of a 3 M-vertex shot system (about 7 entries a row; a restriction's 30 or more)
+CHECK_CASES = ((3000, 3000, 7), (500, 4000, 40), (4000, 500, 3), (3_000_000, 3_000_000, 7), (100_000, 3_000_000, 40))
+
+
+def _check() -> None:
+    """Each fused step of each kernel against SciPy (``python -m``); a mismatch ends the process
+    with one line naming the kernel, the shape and the step."""
+    import cupy as cp
+    import numpy as np
+
     rng = np.random.default_rng(0)
-    for shape, density in (((3000, 3000), 0.003), ((500, 4000), 0.02), ((4000, 500), 0.01)):
-        M = sp.random(*shape, density=density, random_state=rng, format="csr")
-        x, b, w = rng.normal(size=shape[1]), rng.normal(size=shape[0]), rng.normal(size=shape[0])
+    for rows, cols, per_row in CHECK_CASES:
+        M = _random_rows(rows, cols, per_row, rng)
+        x, b, w = rng.normal(size=cols), rng.normal(size=rows), rng.normal(size=rows)
         xd, bd, wd = cp.asarray(x), cp.asarray(b), cp.asarray(w)
+        Mx = M @ x
         for kind in KERNELS:
             F = FusedCsr(M, kernel=kind)
-            checks = [(F @ xd, M @ x), (F.residual(xd, bd), b - M @ x), (F.add_product(bd, xd), b + M @ x)]
-            if shape[0] == shape[1]:
-                checks.append((F.sweep(xd, bd, wd), x + w * (b - M @ x)))
-            for got, want in checks:
-                np.testing.assert_allclose(cp.asnumpy(got), want, rtol=1e-12, atol=1e-12)
+            steps = {"product": (F @ xd, Mx), "residual": (F.residual(xd, bd), b - Mx),
+                     "add_product": (F.add_product(bd, xd), b + Mx)}
+            if rows == cols:
+                steps["sweep"] = (F.sweep(xd, bd, wd), x + w * (b - Mx))
+            for step, (got, want) in steps.items():
+                error = float(np.abs(cp.asnumpy(got) - want).max() / max(np.abs(want).max(), 1.0))
+                if not error <= 1e-12:
+                    raise SystemExit(f"the {kind} kernel's {step} on a {rows}x{cols} matrix is off SciPy's by "
+                                     f"{error:.3g} (relative)")
     cp.cuda.Device().synchronize()
 
 

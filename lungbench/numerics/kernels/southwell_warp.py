@@ -35,12 +35,18 @@ wp = warp()
 
 #: sweeps/rounds between residual checks on CUDA (captured in one graph; a check syncs the host)
 CHECK_EVERY_CUDA = 16
+#: iterations between residual checks of Warp's CG (on every device)
+CG_CHECK_EVERY = 10
 
 
 def checked_every(solver: str, device: str) -> int:
-    """Steps between convergence checks of ``solver`` on ``device``: a count (and its time) may
-    run up to this minus one step past convergence (Warp's CG checks every iteration)."""
-    return CHECK_EVERY_CUDA if solver in ("jacobi", "parallel") and str(device).startswith("cuda") else 1
+    """Steps between convergence checks of ``solver`` on the Warp ``device`` (1 for ``host``, the
+    SciPy solvers): a count, and its time, may run up to this minus one step past convergence
+    (for CG, in each of its tightening rounds)."""
+    device = str(device)
+    if solver == "cg" and (device == "cpu" or device.startswith("cuda")):
+        return CG_CHECK_EVERY
+    return CHECK_EVERY_CUDA if solver in ("jacobi", "parallel") and device.startswith("cuda") else 1
 
 
 # ---- per-frame update -------------------------------------------------------------------------
@@ -438,7 +444,7 @@ def solve_cg(adjacency: sp.csr_matrix, strain, rho: float, graph: DeviceGraph, f
     iterations = 0
     rtol = tol
     for _ in range(8):
-        its, _, _ = wl.cg(Kd, rhs, x, tol=rtol, maxiter=max_iterations, check_every=10, use_cuda_graph=graph.is_cuda)
+        its, _, _ = wl.cg(Kd, rhs, x, tol=rtol, maxiter=max_iterations, check_every=CG_CHECK_EVERY, use_cuda_graph=graph.is_cuda)
         iterations += int(its)
         wp.launch(_scale, dim=graph.n, inputs=[x, t_d, shot], device=d)
         if graph.residual(shot, force) <= tol:

@@ -1,5 +1,5 @@
 """Warp kernels of the explicit mass-spring step: one substep is three fused launches, a frame
-of substeps one CUDA graph.
+of substeps a few replays of CUDA graphs captured once.
 
 Per substep (float64, as the NumPy path :meth:`lungbench.numerics.springs.MassSpring.step_explicit`):
 
@@ -13,11 +13,14 @@ Per substep (float64, as the NumPy path :meth:`lungbench.numerics.springs.MassSp
    evaluated from both ends, which costs twice the flops and no scatter), adds the tether and
    the viscous term and takes the symplectic Euler step into the other buffer.
 
-A block with an odd number of substeps ends with one copy back, so the state always ends in the
-first buffer. On CUDA a frame is a few replays of captured blocks (powers of two of substeps, up
-to ``GRAPH_BLOCK``), so the adaptive step's changing count captures nothing new. The device
-:class:`DeviceSprings` is built from a :class:`~lungbench.numerics.springs.MassSpring`; on
-Warp's ``cpu`` device the same launches run without graphs (CI tests them against NumPy).
+On CUDA a frame replays blocks of substeps, each a graph: a power of two of substeps up to
+``GRAPH_BLOCK``, all captured when the system is built, so the adaptive step's count, new every
+frame, captures nothing inside a timed frame (:func:`frame_blocks` splits a count). A block
+with an odd number of substeps (the block of one) ends with one copy back, so every block
+starts and ends in the first buffer; the controller's substep counter lives on the device, so
+the split changes no bit. The device :class:`DeviceSprings` is built from a
+:class:`~lungbench.numerics.springs.MassSpring`; on Warp's ``cpu`` device the same launches run
+without graphs (CI tests them against NumPy, and the graphs too: Warp captures on its cpu device).
 """
 from __future__ import annotations
 
@@ -31,6 +34,13 @@ wp = warp()
 CHUNK = wp.constant(64)
 #: the largest number of substeps in one captured CUDA graph (about six launches each)
 GRAPH_BLOCK = 256
+
+
+def frame_blocks(substeps: int) -> list[int]:
+    """``substeps`` as graph blocks: as many of :data:`GRAPH_BLOCK` as fit, then the powers of two
+    of the rest, largest first (``166 → [128, 32, 4, 2]``)."""
+    whole, rest = divmod(int(substeps), GRAPH_BLOCK)
+    return [GRAPH_BLOCK] * whole + [1 << b for b in reversed(range(rest.bit_length())) if rest >> b & 1]
 
 # controller state, a float64 array: inputs set by the host each frame, state carried on the device
 START, TARGET, STEP, STEPS, INTEGRAL, PRESSURE, REST_VOLUME, COMPLIANCE, DT, TAU_I, OMEGA_B = range(11)
@@ -152,8 +162,12 @@ class DeviceSprings:
             sizes.append(-(-sizes[-1] // CHUNK))
         self.levels = [wp.zeros(max(s, 1), dtype=wp.float64, device=device) for s in sizes]
         self._sizes = sizes
-        self._graphs: dict[int, object] = {}
         self.n = n
+        #: a frame as replays of captured blocks (on CUDA; a test turns it on for the cpu device)
+        self.use_graphs = self.is_cuda
+        self._graphs: dict[int, object] = {}
+        if self.use_graphs:  # here, in prepare: never inside a timed frame
+            self._capture_blocks()
 
     @property
     def is_cuda(self) -> bool:
@@ -181,26 +195,26 @@ class DeviceSprings:
             wp.copy(self.x[0], self.x[1])
             wp.copy(self.v[0], self.v[1])
 
-    def _blocks(self, substeps: int) -> list[int]:
-        """``substeps`` as graph blocks: as many of :data:`GRAPH_BLOCK` as fit, then the powers of
-        two of the rest (``166 → [128, 32, 4, 2]``)."""
-        whole, rest = divmod(int(substeps), GRAPH_BLOCK)
-        return [GRAPH_BLOCK] * whole + [1 << b for b in reversed(range(rest.bit_length())) if rest >> b & 1]
+    def _capture_blocks(self) -> None:
+        """One graph for each block size (1, 2, 4, ... GRAPH_BLOCK substeps); capturing records
+        the launches without running them."""
+        wp.load_module(device=self.device)
+        size = 1
+        while size <= GRAPH_BLOCK:
+            with wp.ScopedCapture(device=self.device) as capture:
+                self._frame_body(size)
+            self._graphs[size] = capture.graph
+            size *= 2
 
     def launch_frame(self, substeps: int) -> None:
-        """``substeps`` substeps from buffer 0 back into it. On CUDA, a few graph replays: one
-        graph a block of substeps (a power of two up to :data:`GRAPH_BLOCK`, each ending in buffer
-        0), captured once, so a frame whose substep count differs from the last one captures
-        nothing new (the adaptive step changes it every frame)."""
-        if not self.is_cuda:
+        """``substeps`` substeps from buffer 0 back into it: on CUDA a few replays of the graphs
+        captured when the system was built (:func:`frame_blocks`)."""
+        if not self.use_graphs:
             self._frame_body(substeps)
             return
-        for block in self._blocks(substeps):
-            if block not in self._graphs:
-                wp.load_module(device=self.device)
-                with wp.ScopedCapture(device=self.device) as capture:
-                    self._frame_body(block)
-                self._graphs[block] = capture.graph
+        if not self._graphs:  # use_graphs turned on after the build (a test, on the cpu device)
+            self._capture_blocks()
+        for block in frame_blocks(substeps):
             wp.capture_launch(self._graphs[block])
 
     def set_controller(self, start: float, target: float, substeps: int, integral: float, rest_volume: float,
@@ -228,9 +242,10 @@ class DeviceSprings:
         self.launch_frame(substeps)
         return self.download()
 
-    def seconds_per_substep(self, substeps: int = 100, repeats: int = 5) -> float:
-        """Median device time of one substep in a graph of ``substeps`` (CUDA events; wall time
-        on the cpu device). The state is restored afterwards."""
+    def seconds_per_substep(self, substeps: int = GRAPH_BLOCK, repeats: int = 5) -> float:
+        """Median device time of one substep in a frame of ``substeps`` (one graph at
+        ``GRAPH_BLOCK``; CUDA events; wall time on the cpu device). The state is restored
+        afterwards."""
         from lungbench.numerics.kernels.device_timing import median_seconds_per_frame
 
         saved = (self.x[0].numpy().copy(), self.v[0].numpy().copy(), self.state.numpy().copy())  # numpy() may be a view
