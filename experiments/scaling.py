@@ -463,7 +463,6 @@ def _solve_section(solve, figures: Path, card: str) -> list[str]:
         lines += [f"At {int(s.n_vertices.iloc[0]):,} vertices and ρ = {s.rho.min():g}: " + "; ".join(parts) + ".",
                   "Jacobi and Parallel Southwell need iterations growing like 1/(1−ρ), CG like 1/√(1−ρ); a "
                   "solver whose time at a smaller ρ predicts more than `solve_max_seconds` is skipped.", ""]
-        by = {r.solver: r for r in first.itertuples() if r.device != "host"}
         if "checked_every" in s and (s.checked_every > 1).any():
             batched = s[s.checked_every > 1].drop_duplicates("solver")
             named = "; ".join(f"{r.solver} every {int(r.checked_every)}" for r in batched.itertuples())
@@ -471,6 +470,7 @@ def _solve_section(solve, figures: Path, card: str) -> list[str]:
                       "Southwell between replays of a captured graph, a check waiting for the device; Warp's CG "
                       "by its `check_every`), so their counts and times may include that many steps, less one, "
                       "past convergence (`checked_every`).", ""]
+        by = {r.solver: r for r in first.itertuples() if r.device != "host"}
         if "jacobi" in by and "parallel" in by:
             j, q = by["jacobi"], by["parallel"]
             lines += [f"Parallel Southwell does {q.work / j.work:.2f}× Jacobi's work (edge visits) but needs "

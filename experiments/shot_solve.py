@@ -124,9 +124,9 @@ def _gpu_rows(cfg: dict, n: int, last_cg: dict, systems: dict) -> list[dict]:
                 rows.append(_row(n, rho_kind, rho, device, solver, status="failed", reason=f"{type(exc).__name__}: {exc}"))
                 continue
             last_cg[solver, rho_kind] = seconds
+            every = southwell_warp.checked_every("cg", device) if solver == "warp_cg" else 1  # CuPy's: every one
             rows.append(_row(n, rho_kind, rho, device, solver, status="ok", iterations=iterations, setup_s=0.0,
-                             seconds=seconds, residual=residual, checked_every=southwell_warp.checked_every(
-                                 "cg", device) if solver == "warp_cg" else 1))
+                             seconds=seconds, residual=residual, checked_every=every))
         t0 = time.perf_counter()
         hierarchy = amg.AmgHierarchy(K, device=device)
         setup = time.perf_counter() - t0
