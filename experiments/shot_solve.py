@@ -145,8 +145,9 @@ def _amg_rows(cfg: dict, n: int, rho_kind: str, system: tuple, kernels: str) -> 
         row = dict(cycle=cycle, kernels=kernels, setup_s=setup, levels=hierarchy.n_levels)
         try:
             form = hierarchy.with_fused(kernels == "fused")
-            amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)  # warm-up: CuPy compiles on first use
-            r = amg.pcg_shot(form, K, t, E, tol=cfg["tol"], cycle=cycle)
+            # K=None: the hierarchy's finest operator, which is K already on the device (no upload a call)
+            amg.pcg_shot(form, None, t, E, tol=cfg["tol"], cycle=cycle)  # warm-up: CuPy compiles on first use
+            r = amg.pcg_shot(form, None, t, E, tol=cfg["tol"], cycle=cycle)
         except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
             rows.append(_row(n, rho_kind, rho, cfg["device"], "amg", status="failed",
                              reason=f"{type(exc).__name__}: {exc}", **row))

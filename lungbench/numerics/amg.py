@@ -355,7 +355,8 @@ def pcg_shot(hierarchy: AmgHierarchy, K, t: np.ndarray, E: sp.csr_matrix, force:
     """Preconditioned CG on ``K x = f/t`` (``shot = t·x``), stopping on the shooting residual
     ``max|f + Eᵀ shot − shot| / f ≤ tol``, evaluated on the device each iteration as
     ``max|t · (f/t − K x)| / f`` (the same quantity, since ``I − Eᵀ = T K T⁻¹``). ``cycle``:
-    ``K`` or ``V`` (None: :func:`default_cycle` of the hierarchy's device)."""
+    ``K`` or ``V`` (None: :func:`default_cycle` of the hierarchy's device). ``K`` None: the
+    hierarchy's finest operator, already on its device (the hierarchy was built from this K)."""
     xp = hierarchy.xp
     cycle = cycle or default_cycle(hierarchy.device)
     Kd = hierarchy.levels[0].A if K is None else hierarchy.put(K)
