@@ -128,7 +128,7 @@ def _gpu_rows(cfg: dict, n: int, last_cg: dict, systems: dict) -> list[dict]:
             rows.append(_row(n, rho_kind, rho, device, solver, status="ok", iterations=iterations, setup_s=0.0,
                              seconds=seconds, residual=residual, checked_every=every))
         t0 = time.perf_counter()
-        hierarchy = amg.AmgHierarchy(K, device=device)
+        hierarchy = amg.AmgHierarchy(K, device=device, fused=False)  # the fused form runs last (_fused_rows)
         setup = time.perf_counter() - t0
         systems[n, rho_kind] = (rho, E, K, t, hierarchy, setup)
         rows += _amg_rows(cfg, n, rho_kind, systems[n, rho_kind], "cupy")
