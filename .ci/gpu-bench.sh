@@ -8,6 +8,11 @@ set -u
 : "${OUT:?set OUT to the folder the results go to}"
 TESTS_S=${TESTS_S:-0}; BENCH_S=${BENCH_S:-540}
 cd "$(dirname "$0")/.."
+# Warp's CPU compiler, where .ci/pack-gpu-cpu-compiler.sh staged it (Newton runs Warp kernels on the cpu device)
+if [ -f /tmp/gpu-stage/warp-clang.so.xz ]; then
+  bin=$("${PYTHON:-python}" -c "import os, warp; print(os.path.join(os.path.dirname(warp.__file__), 'bin'))")
+  [ -f "$bin/warp-clang.so" ] || xz -dc /tmp/gpu-stage/warp-clang.so.xz > "$bin/warp-clang.so"
+fi
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; nproc; date -u
   # Warp's own start-up, with its warnings (lungbench's runs silence them; a driver too old for the wheel says so here)
   "${PYTHON:-python}" -c "import warp as wp; wp.init(); print('warp', wp.__version__, 'cuda', wp.is_cuda_available())"

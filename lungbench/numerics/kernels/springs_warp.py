@@ -95,7 +95,15 @@ def vertex_step(x: wp.array(dtype=wp.vec3d), v: wp.array(dtype=wp.vec3d), rest: 
     i = wp.tid()
     xi = x[i]
     vi = v[i]
-    force = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    zero = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    if free[i] == wp.float64(0.0):
+        # a held node stays where it is (free = 0 zeroes its velocity): its force is not summed.
+        # A lung's centre node holds a recoil spring to every vertex of that lung, and one thread
+        # summing them made a substep's time grow with the vertex count (25 ms at 65 k on an H100)
+        v_out[i] = zero
+        x_out[i] = xi
+        return
+    force = zero
     for e in range(spring_start[i], spring_start[i + 1]):
         j = spring_other[e]
         d = x[j] - xi
@@ -105,7 +113,7 @@ def vertex_step(x: wp.array(dtype=wp.vec3d), v: wp.array(dtype=wp.vec3d), rest: 
         if beta != wp.float64(0.0):
             magnitude = magnitude + beta * k * wp.dot(v[j] - vi, d) / length
         force += (magnitude / length) * d
-    gradient = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    gradient = zero
     for c in range(face_start[i], face_start[i + 1]):
         pair = face_pair[c]
         gradient += wp.cross(x[pair[0]], x[pair[1]])
