@@ -8,7 +8,7 @@
 # a line to .gpu/a/stage.sh that stages it; .ci/gpu-bench.sh puts it into the staged Warp.
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
-[ -f .gpu/a/stage.sh ] || { echo "no .gpu/a/stage.sh: run 'bash ../shared/device/pack-gpu.sh' first" >&2; exit 1; }
+[ -f .gpu/a/stage.sh ] || { echo "no .gpu/a/stage.sh: run 'bash ../shared/device/pack-gpu.sh' first" >&2; exit 2; }
 # the version rule of pack-gpu.sh
 ver=${1:-$(python3 -c "import importlib.metadata as m; print(m.version('warp-lang'))" 2>/dev/null || echo 1.19.0)}
 tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT

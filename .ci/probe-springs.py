@@ -5,11 +5,17 @@ import sys, time
 import numpy as np
 import warp as wp
 from lungbench.contract import registry
+from lungbench.core.errors import SkipRun, UserError
 from lungbench.geometry.loading import load_mesh
 from lungbench.physiology import scenarios
 from lungbench.numerics.kernels import springs_warp as sw
+from lungbench.numerics.kernels.warp_runtime import check_device
 
-dev = sys.argv[1] if len(sys.argv) > 1 else "cuda:0"
+try:
+    dev = check_device(sys.argv[1] if len(sys.argv) > 1 else "cuda:0")
+except (UserError, SkipRun) as exc:
+    print(f"probe-springs: {exc}", file=sys.stderr)
+    sys.exit(2)
 print("warp", wp.__version__, "mode", wp.config.mode, "verify_fp", wp.config.verify_fp, "verify_cuda", wp.config.verify_cuda)
 for n in (1000, 16000):
     mesh = load_mesh(f"phantom:{n}")
@@ -28,9 +34,7 @@ for n in (1000, 16000):
     for lv in range(1, len(s._sizes)):
         print(f"  chunk_sums[{lv}]       %.1f us" % (1e6 * timed(lambda: wp.launch(sw.chunk_sums, dim=s._sizes[lv], inputs=[s.levels[lv-1], s._sizes[lv-1], s.levels[lv]], device=dev))))
     print("  controller          %.1f us" % (1e6 * timed(lambda: wp.launch(sw.controller, dim=1, inputs=[s.levels[-1], s.state], device=dev))))
-    st = system
-    args = [s.x[0], s.v[0], s.rest, s.spring_start, s.spring_other, s.spring_k, s.spring_length, s.face_start, s.face_pair,
-            s.inv_mass, s.free, wp.float64(st.beta), wp.float64(st.gamma), wp.float64(st.tether), s.state, s.x[1], s.v[1]]
+    args = s.vertex_step_inputs(0)
     print("  vertex_step         %.1f us" % (1e6 * timed(lambda: wp.launch(sw.vertex_step, dim=s.n, inputs=args, device=dev))))
     if s._graphs:
         print("  graph of 256 / 256  %.1f us" % (1e6 * timed(lambda: wp.capture_launch(s._graphs[256]), reps=3) / 256))

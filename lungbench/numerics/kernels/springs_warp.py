@@ -181,20 +181,23 @@ class DeviceSprings:
     def is_cuda(self) -> bool:
         return wp.get_device(self.device).is_cuda
 
+    def vertex_step_inputs(self, source: int) -> list:
+        """The inputs of :func:`vertex_step` from buffer ``source`` into the other one."""
+        s, target = self.system, 1 - source
+        return [self.x[source], self.v[source], self.rest, self.spring_start, self.spring_other, self.spring_k,
+                self.spring_length, self.face_start, self.face_pair, self.inv_mass, self.free,
+                wp.float64(s.beta), wp.float64(s.gamma), wp.float64(s.tether), self.state,
+                self.x[target], self.v[target]]
+
     def _substep(self, source: int) -> None:
-        s, dev = self.system, self.device
-        target = 1 - source
+        dev = self.device
         if self._sizes[0]:
             wp.launch(face_volumes, dim=self._sizes[0], inputs=[self.x[source], self.faces, self.levels[0]], device=dev)
             for level in range(1, len(self._sizes)):
                 wp.launch(chunk_sums, dim=self._sizes[level], inputs=[self.levels[level - 1], self._sizes[level - 1],
                                                                       self.levels[level]], device=dev)
         wp.launch(controller, dim=1, inputs=[self.levels[-1], self.state], device=dev)
-        wp.launch(vertex_step, dim=self.n,
-                  inputs=[self.x[source], self.v[source], self.rest, self.spring_start, self.spring_other, self.spring_k,
-                          self.spring_length, self.face_start, self.face_pair, self.inv_mass, self.free,
-                          wp.float64(s.beta), wp.float64(s.gamma), wp.float64(s.tether), self.state,
-                          self.x[target], self.v[target]], device=dev)
+        wp.launch(vertex_step, dim=self.n, inputs=self.vertex_step_inputs(source), device=dev)
 
     def _frame_body(self, substeps: int) -> None:
         for k in range(substeps):
