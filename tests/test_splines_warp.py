@@ -6,22 +6,38 @@ import pytest
 from lungbench.contract import registry
 from lungbench.core.errors import UserError
 from lungbench.physiology import scenarios
-from lungbench.numerics.kernels.splines_warp import DeviceLattice
+from lungbench.numerics.kernels.splines_warp import BASES, DeviceLattice, span_polynomials
 from lungbench.numerics.kernels.warp_runtime import warp
-from lungbench.numerics.splines import evaluate
+from lungbench.numerics.splines import Direction, evaluate
 
 wp = warp()
 DEVICES = (["cpu"] if wp.is_cpu_available() else []) + (["cuda:0"] if wp.is_cuda_available() else [])
 F32 = 2e-6  # float32, relative to the lung's size
 
 
+@pytest.mark.parametrize("n", [4, 5, 8, 12])
+def test_span_polynomials_are_the_clamped_cubic_basis(n):
+    direction = Direction(n, 3)
+    table = span_polynomials(direction)
+    intervals = n - 3
+    u = np.random.default_rng(n).uniform(0.0, 1.0, 500)
+    span = np.minimum((u * intervals).astype(int), intervals - 1)
+    t = u * intervals - span
+    values = np.einsum("mjk,mk->mj", table[span], np.vander(t, 4, increasing=True))
+    indices, expected = direction.local_basis(u)
+    assert np.array_equal(indices[:, 0], span)
+    np.testing.assert_allclose(values, expected, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(values.sum(axis=1), 1.0, rtol=0, atol=1e-12)  # a partition of unity
+
+
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("basis", BASES)
 @pytest.mark.parametrize("degree,grid", [(3, 8), (2, 5)])
-def test_random_control_motion_matches_the_sparse_basis(phantom, device, degree, grid):
+def test_random_control_motion_matches_the_sparse_basis(phantom, device, basis, degree, grid):
     mesh = phantom("anatomical-pair:1000")
     m = registry.create("nurbs", degree=degree, grid=grid)
     m.prepare(mesh, scenarios.get("upright"))
-    lattice = DeviceLattice(mesh.vertices, m.patches, device)
+    lattice = DeviceLattice(mesh.vertices, m.patches, device, basis)
     rng = np.random.default_rng(3)
     D = rng.normal(scale=5.0, size=(len(m.patches), lattice.n_control, 3))
     expected = mesh.vertices.copy()

@@ -10,6 +10,11 @@ the lung's control displacements, which stay in cache. Bytes a vertex: 12 (rest)
 ``3(p+1)² + (p+1)³·4`` flops more. At degree 3 (the default) a kernel of its own has every loop
 constant (unrolled, the basis in registers) and reads each control point as one 16-byte vector
 (the displacements are padded to four lanes). Runs on Warp's ``cpu`` device (CI) and on ``cuda``.
+
+Two forms of the cubic basis (``DeviceLattice(basis=...)``): ``recurrence`` runs Cox–de Boor in
+the kernel (six divisions a direction); ``table`` reads the span's four basis polynomials from a
+small table (:func:`span_polynomials`, one 4×4 matrix a knot span, in cache) and evaluates them
+at the local parameter, sixteen multiply-adds a direction and no division.
 """
 from __future__ import annotations
 
@@ -126,10 +131,66 @@ def ffd_update_cubic(rest: wp.array(dtype=wp.vec3f), params: wp.array(dtype=wp.v
     out[i] = rest[i] + wp.vec3f(total[0], total[1], total[2])
 
 
-class DeviceLattice:
-    """The ``nurbs`` volume lattices of a mesh on a Warp device (one lattice a lung)."""
+def span_polynomials(direction) -> np.ndarray:
+    """``(intervals, 4, 4)``: row ``j`` of span ``s`` holds the coefficients of ``1, t, t², t³``
+    of basis function ``s + j`` on that span, ``t = u·intervals − s`` in [0, 1] (the clamped
+    uniform cubic knot vector of :class:`lungbench.numerics.splines.Direction`). Each cubic is
+    fitted exactly through four of its values inside the span."""
+    if direction.degree != 3 or direction.periodic:
+        raise ValueError("span polynomials are for clamped cubic directions")
+    intervals = direction.n - 3
+    t = np.array([0.125, 0.375, 0.625, 0.875])
+    vandermonde = np.vander(t, 4, increasing=True)
+    table = np.empty((intervals, 4, 4))
+    for span in range(intervals):
+        indices, values = direction.local_basis((span + t) / intervals)
+        if not np.all(indices[:, 0] == span):
+            raise ValueError("unexpected basis layout")
+        table[span] = np.linalg.solve(vandermonde, values).T
+    return table
 
-    def __init__(self, rest: np.ndarray, patches, device: str):
+
+@wp.func
+def table_basis_values(u: float, intervals: int, table: wp.array(dtype=wp.mat44f)):
+    """:func:`cubic_basis_values` from the span's polynomials (:func:`span_polynomials`)."""
+    x = u * float(intervals)
+    span = wp.clamp(int(x), 0, intervals - 1)
+    t = x - float(span)
+    return span, table[span] * wp.vec4f(1.0, t, t * t, t * t * t)
+
+
+@wp.kernel
+def ffd_update_table(rest: wp.array(dtype=wp.vec3f), params: wp.array(dtype=wp.vec3f), lung: wp.array(dtype=wp.uint8),
+                     displacement: wp.array2d(dtype=wp.vec4f), table: wp.array(dtype=wp.mat44f), n: int,
+                     out: wp.array(dtype=wp.vec3f)):
+    """:func:`ffd_update_cubic` with the basis from the span table."""
+    i = wp.tid()
+    u = params[i]
+    patch = int(lung[i])
+    intervals = n - 3
+    su, Nu = table_basis_values(u[0], intervals, table)
+    sv, Nv = table_basis_values(u[1], intervals, table)
+    sw, Nw = table_basis_values(u[2], intervals, table)
+    total = wp.vec4f(0.0, 0.0, 0.0, 0.0)
+    for a in range(4):
+        for b in range(4):
+            row = ((su + a) * n + (sv + b)) * n + sw
+            inner = Nw[0] * displacement[patch, row] + Nw[1] * displacement[patch, row + 1] + \
+                Nw[2] * displacement[patch, row + 2] + Nw[3] * displacement[patch, row + 3]
+            total += (Nu[a] * Nv[b]) * inner
+    out[i] = rest[i] + wp.vec3f(total[0], total[1], total[2])
+
+
+BASES = ("recurrence", "table")
+
+
+class DeviceLattice:
+    """The ``nurbs`` volume lattices of a mesh on a Warp device (one lattice a lung); ``basis``
+    picks the cubic basis form (module docstring; other degrees always use the recurrence)."""
+
+    def __init__(self, rest: np.ndarray, patches, device: str, basis: str = "recurrence"):
+        if basis not in BASES:
+            raise ValueError(f"basis must be one of {', '.join(BASES)}; got {basis!r}")
         self.device = device = check_device(device)
         directions = patches[0].directions
         if any(d.periodic or d.n != directions[0].n or d.degree != directions[0].degree for d in directions) or \
@@ -146,6 +207,10 @@ class DeviceLattice:
             params[patch.indices] = (patch.params - lo) / (hi - lo)  # fractions of [0, 1]: the kernel's knots
             lung[patch.indices] = label
         self.n, self.degree = directions[0].n, directions[0].degree
+        self.basis = basis if self.degree == 3 else "recurrence"
+        self.table = None
+        if self.basis == "table":
+            self.table = wp.array(span_polynomials(directions[0]).astype(np.float32), dtype=wp.mat44f, device=device)
         self.n_control = len(patches[0].control)
         self.n_vertices = n_vertices
         self.rest = wp.array(np.asarray(rest, np.float32), dtype=wp.vec3f, device=device)
@@ -161,6 +226,11 @@ class DeviceLattice:
         return self.n_vertices * (12 + 12 + 1 + 12)  # the control points stay in cache
 
     def launch(self) -> None:
+        if self.table is not None:
+            wp.launch(ffd_update_table, dim=self.n_vertices, inputs=[self.rest, self.params, self.lung,
+                                                                      self.displacement, self.table, self.n, self.out],
+                      device=self.device)
+            return
         if self.degree == 3:
             wp.launch(ffd_update_cubic, dim=self.n_vertices,
                       inputs=[self.rest, self.params, self.lung, self.displacement, self.n, self.out], device=self.device)
