@@ -1,6 +1,6 @@
 """The kernel table's device timings at chosen sizes, without the bench around them: the
 `southwell` update (random shot and directions: its time does not depend on them), the `nurbs`
-lattice in each basis form, and a `mass_spring` surface substep (up to 1 M vertices).
+lattice in each thread order (cells, mesh), and a `mass_spring` surface substep (up to 1 M vertices).
     python .ci/probe-kernels.py [cuda:0|cpu] [n_vertices ...]"""
 import sys
 import time
@@ -11,7 +11,7 @@ from lungbench.contract import registry
 from lungbench.core.errors import SkipRun, UserError
 from lungbench.geometry.loading import load_mesh
 from lungbench.numerics.kernels.device_timing import time_update
-from lungbench.numerics.kernels.splines_warp import BASES
+from lungbench.numerics.kernels.splines_warp import ORDERS
 from lungbench.numerics.kernels.springs_warp import DeviceSprings
 from lungbench.numerics.kernels.warp_runtime import check_device
 from lungbench.physiology import scenarios
@@ -30,10 +30,9 @@ for n in sizes:
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     update = time_update(mesh.vertices, rng.uniform(0.5, 1.5, mesh.n_vertices), direction, dev)["precombined_s"]
     line = [f"n={mesh.n_vertices}", f"update {1e6 * update:.1f} us"]
-    for basis in BASES:
-        lattice = registry.create("nurbs").device_lattice(mesh, dev, basis)
-        s = lattice.seconds_per_frame()
-        line.append(f"nurbs[{basis}] {1e6 * s:.1f} us ({s / update:.2f}x update)")
+    for order in ORDERS:
+        s = registry.create("nurbs").device_lattice(mesh, dev, order).seconds_per_frame()
+        line.append(f"nurbs[{order} order] {1e6 * s:.1f} us ({s / update:.2f}x update)")
     if mesh.n_vertices <= 1000000:
         system = registry.create("mass_spring", structure="surface").network(mesh, scenarios.get("upright"))
         springs = DeviceSprings(system, dev)

@@ -204,10 +204,10 @@ class Nurbs(Method):
         seen = support > 1e-12 * support.max()
         return np.where(seen, weighted / np.where(seen, support, 1.0), at_point)
 
-    def device_lattice(self, mesh, device: str, basis: str = "recurrence"):
+    def device_lattice(self, mesh, device: str, order: str = "cells"):
         """The lattices of this method's parameters around each lung of ``mesh`` on a Warp
         ``device``, without preparing the method (no host basis: for timing the evaluation);
-        ``basis`` is :class:`~lungbench.numerics.kernels.splines_warp.DeviceLattice`'s."""
+        ``order`` is :class:`~lungbench.numerics.kernels.splines_warp.DeviceLattice`'s thread layout."""
         from lungbench.numerics.kernels.splines_warp import DeviceLattice
 
         patches = []
@@ -216,7 +216,7 @@ class Nurbs(Method):
             patch = volume_patch(mesh.vertices[idx], self.params["grid"], self.params["degree"], basis=False)
             patch.indices = idx
             patches.append(patch)
-        return DeviceLattice(mesh.vertices, patches, device, basis)
+        return DeviceLattice(mesh.vertices, patches, device, order)
 
     def frame(self, target_volume):
         if self.lattice is None:

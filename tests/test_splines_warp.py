@@ -6,7 +6,7 @@ import pytest
 from lungbench.contract import registry
 from lungbench.core.errors import UserError
 from lungbench.physiology import scenarios
-from lungbench.numerics.kernels.splines_warp import BASES, DeviceLattice, span_polynomials
+from lungbench.numerics.kernels.splines_warp import ORDERS, DeviceLattice, cell_slots, lattice_cells, span_polynomials
 from lungbench.numerics.kernels.warp_runtime import warp
 from lungbench.numerics.splines import Direction, evaluate
 
@@ -30,14 +30,34 @@ def test_span_polynomials_are_the_clamped_cubic_basis(n):
     np.testing.assert_allclose(values.sum(axis=1), 1.0, rtol=0, atol=1e-12)  # a partition of unity
 
 
+def test_cell_slots_group_each_cell_in_fours_and_keep_every_vertex_once():
+    cells = np.random.default_rng(1).integers(0, 7, 1001)
+    slots = cell_slots(cells, 4)
+    assert len(slots) % 4 == 0
+    real = slots[slots >= 0]
+    assert np.array_equal(np.sort(real), np.arange(1001))
+    for thread in slots.reshape(-1, 4):
+        kept = thread[thread >= 0]
+        assert len(kept) and thread[0] >= 0 and len(np.unique(cells[kept])) == 1  # one cell a thread
+        assert np.all(np.diff(kept) > 0) and np.all(thread[len(kept):] < 0)  # mesh order, pads last
+    assert len(slots) - 1001 < 4 * len(np.unique(cells))  # fewer than four pads a cell
+
+
+def test_lattice_cells_match_the_kernels_float32_spans():
+    params = np.array([[0.0, 0.3, 1.0], [0.7, 0.5, 0.95]], np.float32)
+    cells = lattice_cells(params, np.array([0, 1], np.uint8), 5)
+    assert list(cells) == [(0 * 5 + 1) * 5 + 4, ((1 * 5 + 3) * 5 + 2) * 5 + 4]  # u = 1 stays in the last span
+
+
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("basis", BASES)
+@pytest.mark.parametrize("order", ORDERS)
 @pytest.mark.parametrize("degree,grid", [(3, 8), (2, 5)])
-def test_random_control_motion_matches_the_sparse_basis(phantom, device, basis, degree, grid):
+def test_random_control_motion_matches_the_sparse_basis(phantom, device, order, degree, grid):
     mesh = phantom("anatomical-pair:1000")
     m = registry.create("nurbs", degree=degree, grid=grid)
     m.prepare(mesh, scenarios.get("upright"))
-    lattice = DeviceLattice(mesh.vertices, m.patches, device, basis)
+    lattice = DeviceLattice(mesh.vertices, m.patches, device, order)
+    assert lattice.order == (order if degree == 3 else "mesh")
     rng = np.random.default_rng(3)
     D = rng.normal(scale=5.0, size=(len(m.patches), lattice.n_control, 3))
     expected = mesh.vertices.copy()

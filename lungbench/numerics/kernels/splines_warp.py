@@ -11,10 +11,25 @@ the lung's control displacements, which stay in cache. Bytes a vertex: 12 (rest)
 constant (unrolled, the basis in registers) and reads each control point as one 16-byte vector
 (the displacements are padded to four lanes). Runs on Warp's ``cpu`` device (CI) and on ``cuda``.
 
-Two forms of the cubic basis (``DeviceLattice(basis=...)``): ``recurrence`` runs Cox–de Boor in
-the kernel (six divisions a direction); ``table`` reads the span's four basis polynomials from a
-small table (:func:`span_polynomials`, one 4×4 matrix a knot span, in cache) and evaluates them
-at the local parameter, sixteen multiply-adds a direction and no division.
+Two thread layouts (``DeviceLattice(order=...)``):
+
+``mesh``
+    One thread a vertex, in mesh order, the basis by the recurrence above. A warp's 32 vertices
+    then lie in many lattice cells (about 14 on the phantoms, whose vertices run round the lung
+    ring by ring), so each of the 64 control reads fetches many different points.
+``cells`` (the default at degree 3)
+    The vertices grouped by lattice cell (mesh order inside a cell; each group padded to a
+    multiple of four slots with idle copies), four of one cell a thread: each control point is
+    read once for the four, every lane of a warp reading the same one, and the basis comes from
+    the span's four polynomials (:func:`span_polynomials`, a 4×4 table a knot span) at the local
+    parameter, with no division. Positions go back to their mesh slots (a scattered 12-byte
+    store a vertex). They agree with ``mesh`` order to float32 rounding (the basis forms differ).
+
+Measured at 3 M vertices (``.ci/probe-kernels.py``, the phantom): ``mesh`` order 871 µs on an
+H100 and on an H200 alike, ``cells`` 185 µs on the H200 (6.2× the ``southwell`` update there).
+Grouping is what pays (4.3×; the table basis alone gains 8 %); the rest is not the reads: eight
+vertices a thread with the cell's tricubic in power form (a third of the instructions) took
+307 µs on the H100. The scattered stores are the likely bound (unmeasured).
 """
 from __future__ import annotations
 
@@ -23,6 +38,7 @@ import numpy as np
 from lungbench.numerics.kernels.warp_runtime import check_device, warp
 
 wp = warp()
+wp.set_module_options({"enable_backward": False})  # no gradients: half the compile
 
 
 @wp.func
@@ -159,38 +175,99 @@ def table_basis_values(u: float, intervals: int, table: wp.array(dtype=wp.mat44f
     return span, table[span] * wp.vec4f(1.0, t, t * t, t * t * t)
 
 
+@wp.func
+def cell_sum(Nu: wp.vec4f, Nv: wp.vec4f, Nw: wp.vec4f, a: int, b: int, d0: wp.vec4f, d1: wp.vec4f, d2: wp.vec4f,
+             d3: wp.vec4f):
+    """One vertex's term of lattice row ``(a, b)``: ``Nu[a]·Nv[b]·Σ_c Nw[c]·d_c``."""
+    return (Nu[a] * Nv[b]) * (Nw[0] * d0 + Nw[1] * d1 + Nw[2] * d2 + Nw[3] * d3)
+
+
+@wp.func
+def store(vertex: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.vec3f), slot: int, total: wp.vec4f,
+          out: wp.array(dtype=wp.vec3f)):
+    """``out[vertex[slot]] = rest[slot] + total`` (a padding slot, ``vertex < 0``, writes nothing)."""
+    v = vertex[slot]
+    if v >= 0:
+        out[v] = rest[slot] + wp.vec3f(total[0], total[1], total[2])
+
+
 @wp.kernel
-def ffd_update_table(rest: wp.array(dtype=wp.vec3f), params: wp.array(dtype=wp.vec3f), lung: wp.array(dtype=wp.uint8),
+def ffd_update_cells(rest: wp.array(dtype=wp.vec3f), params: wp.array(dtype=wp.vec3f), lung: wp.array(dtype=wp.uint8),
                      displacement: wp.array2d(dtype=wp.vec4f), table: wp.array(dtype=wp.mat44f), n: int,
-                     out: wp.array(dtype=wp.vec3f)):
-    """:func:`ffd_update_cubic` with the basis from the span table."""
-    i = wp.tid()
-    u = params[i]
-    patch = int(lung[i])
+                     vertex: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec3f)):
+    """Four slots of one lattice cell a thread (:func:`cell_slots`): each control point read once
+    for the four, the basis from the span table."""
+    slot = 4 * wp.tid()
+    patch = int(lung[slot])
     intervals = n - 3
-    su, Nu = table_basis_values(u[0], intervals, table)
-    sv, Nv = table_basis_values(u[1], intervals, table)
-    sw, Nw = table_basis_values(u[2], intervals, table)
-    total = wp.vec4f(0.0, 0.0, 0.0, 0.0)
+    p0 = params[slot]
+    p1 = params[slot + 1]
+    p2 = params[slot + 2]
+    p3 = params[slot + 3]
+    su, Nu0 = table_basis_values(p0[0], intervals, table)  # the cell's spans; the others' are the same
+    sv, Nv0 = table_basis_values(p0[1], intervals, table)
+    sw, Nw0 = table_basis_values(p0[2], intervals, table)
+    _su, Nu1 = table_basis_values(p1[0], intervals, table)
+    _sv, Nv1 = table_basis_values(p1[1], intervals, table)
+    _sw, Nw1 = table_basis_values(p1[2], intervals, table)
+    _su, Nu2 = table_basis_values(p2[0], intervals, table)
+    _sv, Nv2 = table_basis_values(p2[1], intervals, table)
+    _sw, Nw2 = table_basis_values(p2[2], intervals, table)
+    _su, Nu3 = table_basis_values(p3[0], intervals, table)
+    _sv, Nv3 = table_basis_values(p3[1], intervals, table)
+    _sw, Nw3 = table_basis_values(p3[2], intervals, table)
+    t0 = wp.vec4f(0.0, 0.0, 0.0, 0.0)
+    t1 = wp.vec4f(0.0, 0.0, 0.0, 0.0)
+    t2 = wp.vec4f(0.0, 0.0, 0.0, 0.0)
+    t3 = wp.vec4f(0.0, 0.0, 0.0, 0.0)
     for a in range(4):
         for b in range(4):
             row = ((su + a) * n + (sv + b)) * n + sw
-            inner = Nw[0] * displacement[patch, row] + Nw[1] * displacement[patch, row + 1] + \
-                Nw[2] * displacement[patch, row + 2] + Nw[3] * displacement[patch, row + 3]
-            total += (Nu[a] * Nv[b]) * inner
-    out[i] = rest[i] + wp.vec3f(total[0], total[1], total[2])
+            d0 = displacement[patch, row]
+            d1 = displacement[patch, row + 1]
+            d2 = displacement[patch, row + 2]
+            d3 = displacement[patch, row + 3]
+            t0 += cell_sum(Nu0, Nv0, Nw0, a, b, d0, d1, d2, d3)
+            t1 += cell_sum(Nu1, Nv1, Nw1, a, b, d0, d1, d2, d3)
+            t2 += cell_sum(Nu2, Nv2, Nw2, a, b, d0, d1, d2, d3)
+            t3 += cell_sum(Nu3, Nv3, Nw3, a, b, d0, d1, d2, d3)
+    store(vertex, rest, slot, t0, out)
+    store(vertex, rest, slot + 1, t1, out)
+    store(vertex, rest, slot + 2, t2, out)
+    store(vertex, rest, slot + 3, t3, out)
 
 
-BASES = ("recurrence", "table")
+def lattice_cells(params: np.ndarray, lung: np.ndarray, intervals: int) -> np.ndarray:
+    """Each vertex's lattice cell (lung, then the knot span in each direction:
+    ``((lung·I + s_u)·I + s_v)·I + s_w``), as the kernels compute it: float32 parameters (fractions
+    of [0, 1]) times the interval count, truncated."""
+    span = np.minimum((params.astype(np.float32) * np.float32(intervals)).astype(np.int64), intervals - 1)
+    return ((lung.astype(np.int64) * intervals + span[:, 0]) * intervals + span[:, 1]) * intervals + span[:, 2]
+
+
+def cell_slots(cells: np.ndarray, per_thread: int = 4) -> np.ndarray:
+    """``(slots,)``: the mesh vertex in each kernel slot, grouped by cell (mesh order inside a
+    cell), each cell's group padded with ``-1`` to a multiple of ``per_thread``."""
+    order = np.argsort(cells, kind="stable")
+    _, counts = np.unique(cells[order], return_counts=True)
+    padded = -(-counts // per_thread) * per_thread
+    slots = np.full(int(padded.sum()), -1, np.int64)
+    starts = np.concatenate([[0], np.cumsum(padded)[:-1]])
+    offsets = np.arange(len(order)) - np.repeat(np.cumsum(counts) - counts, counts)
+    slots[np.repeat(starts, counts) + offsets] = order
+    return slots
+
+
+ORDERS = ("cells", "mesh")
 
 
 class DeviceLattice:
-    """The ``nurbs`` volume lattices of a mesh on a Warp device (one lattice a lung); ``basis``
-    picks the cubic basis form (module docstring; other degrees always use the recurrence)."""
+    """The ``nurbs`` volume lattices of a mesh on a Warp device (one lattice a lung); ``order`` is
+    the thread layout (module docstring; ``cells`` needs degree 3, other degrees use ``mesh``)."""
 
-    def __init__(self, rest: np.ndarray, patches, device: str, basis: str = "recurrence"):
-        if basis not in BASES:
-            raise ValueError(f"basis must be one of {', '.join(BASES)}; got {basis!r}")
+    def __init__(self, rest: np.ndarray, patches, device: str, order: str = "cells"):
+        if order not in ORDERS:
+            raise ValueError(f"order must be one of {', '.join(ORDERS)}; got {order!r}")
         self.device = device = check_device(device)
         directions = patches[0].directions
         if any(d.periodic or d.n != directions[0].n or d.degree != directions[0].degree for d in directions) or \
@@ -207,29 +284,37 @@ class DeviceLattice:
             params[patch.indices] = (patch.params - lo) / (hi - lo)  # fractions of [0, 1]: the kernel's knots
             lung[patch.indices] = label
         self.n, self.degree = directions[0].n, directions[0].degree
-        self.basis = basis if self.degree == 3 else "recurrence"
-        self.table = None
-        if self.basis == "table":
-            self.table = wp.array(span_polynomials(directions[0]).astype(np.float32), dtype=wp.mat44f, device=device)
+        self.order = order if self.degree == 3 else "mesh"
         self.n_control = len(patches[0].control)
         self.n_vertices = n_vertices
-        self.rest = wp.array(np.asarray(rest, np.float32), dtype=wp.vec3f, device=device)
+        rest = np.asarray(rest, np.float32)
+        if self.order == "cells":
+            slots = cell_slots(lattice_cells(params, lung, self.n - 3))
+            last_real = np.maximum.accumulate(np.where(slots >= 0, np.arange(len(slots)), 0))
+            source = slots[last_real]  # a pad slot copies its cell's last vertex (each group starts with one)
+            self.n_slots = len(slots)
+            self.vertex = wp.array(slots.astype(np.int32), dtype=wp.int32, device=device)
+            self.table = wp.array(span_polynomials(directions[0]).astype(np.float32), dtype=wp.mat44f, device=device)
+            rest, params, lung = rest[source], params[source], lung[source]
         self.params = wp.array(params, dtype=wp.vec3f, device=device)
         self.lung = wp.array(lung, dtype=wp.uint8, device=device)
+        self.rest = wp.array(rest, dtype=wp.vec3f, device=device)
         # padded to 16 bytes a control point (aligned vector reads); the fourth lane stays 0
         self.displacement = wp.zeros((len(patches), self.n_control), dtype=wp.vec4f, device=device)
         self._padded = np.zeros((len(patches), self.n_control, 4), np.float32)
-        self.out = wp.empty_like(self.rest)
+        self.out = wp.empty(n_vertices, dtype=wp.vec3f, device=device)
 
     @property
     def bytes_per_frame(self) -> int:
+        if self.order == "cells":  # slots: rest, parameters, lung, vertex index read; positions written
+            return self.n_slots * (12 + 12 + 1 + 4) + self.n_vertices * 12
         return self.n_vertices * (12 + 12 + 1 + 12)  # the control points stay in cache
 
     def launch(self) -> None:
-        if self.table is not None:
-            wp.launch(ffd_update_table, dim=self.n_vertices, inputs=[self.rest, self.params, self.lung,
-                                                                      self.displacement, self.table, self.n, self.out],
-                      device=self.device)
+        if self.order == "cells":
+            wp.launch(ffd_update_cells, dim=self.n_slots // 4, inputs=[self.rest, self.params, self.lung,
+                                                                        self.displacement, self.table, self.n,
+                                                                        self.vertex, self.out], device=self.device)
             return
         if self.degree == 3:
             wp.launch(ffd_update_cubic, dim=self.n_vertices,
