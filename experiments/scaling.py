@@ -184,7 +184,11 @@ def _rival_kernels(cfg, mesh, update_s: float, wall: _Stopwatch) -> dict:
     lattice = wall.part("nurbs_setup", registry.create("nurbs").device_lattice, mesh, cfg["device"])
     nurbs_s = wall.part("nurbs_timing", lattice.seconds_per_frame, frames=cfg["kernel_frames"],
                         repeats=cfg["kernel_repeats"])
-    out = {"nurbs_lattice_s": nurbs_s, "nurbs_ratio_to_update": nurbs_s / update_s}
+    mesh_order = wall.part("nurbs_setup", registry.create("nurbs").device_lattice, mesh, cfg["device"], "mesh")
+    mesh_order_s = wall.part("nurbs_timing", mesh_order.seconds_per_frame, frames=cfg["kernel_frames"],
+                             repeats=cfg["kernel_repeats"])
+    out = {"nurbs_lattice_s": nurbs_s, "nurbs_ratio_to_update": nurbs_s / update_s,
+           "nurbs_mesh_order_s": mesh_order_s}
     if mesh.n_vertices <= cfg["substep_max_vertices"]:
         network = registry.create("mass_spring", structure="surface").network
         system = wall.part("springs_setup", network, mesh, scenarios.get("upright"))
@@ -358,7 +362,8 @@ def read_kernel_table(path: Path) -> tuple[pd.DataFrame, list[str]]:
 def _kernel_section(kernel_rows, left_out=()) -> list[str]:
     k = kernel_rows.copy()
     for col in ("precombined_s", "memcpy_same_bytes_s", "copy_kernel_same_bytes_s", "paper_form_s",
-                "paper_copy_same_bytes_s", "interactive_frame_s", "nurbs_lattice_s", "spring_substep_s"):
+                "paper_copy_same_bytes_s", "interactive_frame_s", "nurbs_lattice_s", "nurbs_mesh_order_s",
+                "spring_substep_s"):
         if col in k:  # rows of an older run may lack the copy-kernel baseline
             k[col[:-2] + "_us"] = k[col] * 1e6
     k["n_vertices"] = k.n_vertices.map("{:,}".format)
@@ -403,12 +408,15 @@ def _rival_kernel_section(k) -> list[str]:
     """The rivals' kernels of the same run (rows of an older run lack them)."""
     if "nurbs_lattice_us" not in k:
         return []
-    cols = [c for c in ("n_vertices", "precombined_us", "nurbs_lattice_us", "nurbs_ratio_to_update", "n_springs",
+    cols = [c for c in ("n_vertices", "precombined_us", "nurbs_lattice_us", "nurbs_ratio_to_update",
+                        "nurbs_mesh_order_us", "n_springs",
                         "spring_substep_us", "substeps_per_s") if c in k]
     lines = ["### The rivals' kernels on the device, same run", "", k[cols].to_markdown(index=False, floatfmt=".3g"), "",
              "`nurbs_lattice`: the `nurbs` lattice (its default grid and degree) evaluated at every vertex, the "
-             "basis computed in the kernel from each vertex's parameters, a graph of frames as above; "
-             "`nurbs_ratio_to_update` is against the `southwell` update (`precombined`) of the same row. "
+             "basis computed in the kernel from each vertex's parameters, the vertices grouped by lattice cell "
+             "(four of one cell a thread), a graph of frames as above; `nurbs_ratio_to_update` is against the "
+             "`southwell` update (`precombined`) of the same row; `nurbs_mesh_order`: the same lattice with one "
+             "thread a vertex in mesh order. "
              "`spring_substep`: one explicit `mass_spring` substep of its surface network (springs on the "
              "edges, bending and recoil springs; `n_springs`), fused kernels with the volume reduction and the "
              "pressure controller on the device, a graph of substeps timed with CUDA events."]
