@@ -44,7 +44,10 @@ recommended.
 **The default, 100 substeps a frame (dt = 1 ms).** 50 hold the egg phantom but not the
 anatomical lungs: on ``anatomical:1000`` a 2 s sine breath blows up at frame 8 (382 substeps);
 100 hold it and ``anatomical-pair:1000`` to 2.5 % of the tidal volume at the worst frame (this
-machine, Warp cpu).
+machine, Warp cpu). They do not hold ``phantom:4000``: a 4-step ramp blows up at frame 1 after 16
+substeps, on Warp's cpu device (this machine) and on an H100 alike; 200 and 400 hold it (Warp cpu).
+So the stable substep count grows as the mesh is refined (here 2× for 4× the vertices, about as
+1/edge length), as an explicit step's does.
 """
 from __future__ import annotations
 
@@ -195,7 +198,8 @@ class Xpbd(Method):
             if k % 16 == 15 or k == steps - 1:
                 if not np.all(np.isfinite(x)) or np.abs(volumes - self.lung_rest).max() > 20 * excursion:
                     raise Unstable(f"xpbd: the soft body blew up after {self.substeps_done + k + 1} substeps "
-                                   f"(dt={dt:.3g} s, {p['iterations']} iterations)")
+                                   f"(dt={dt:.3g} s, {p['iterations']} iterations); raise substeps (a finer mesh "
+                                   "or a stiffer lung needs more)")
         self.substeps_done += steps
         self.frames_done += 1
         self._previous = targets

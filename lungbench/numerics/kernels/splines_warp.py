@@ -25,8 +25,9 @@ Two thread layouts (``DeviceLattice(order=...)``):
     parameter, with no division. Positions go back to their mesh slots (a scattered 12-byte
     store a vertex). They agree with ``mesh`` order to float32 rounding (the basis forms differ).
 
-Measured at 3 M vertices (``.ci/probe-kernels.py``, the phantom): ``mesh`` order 871 µs on an
-H100 and on an H200 alike, ``cells`` 185 µs on the H200 (6.2× the ``southwell`` update there).
+Measured at 3 M vertices (the phantom): ``mesh`` order 872 µs on an H100 and on an H200 alike;
+``cells`` 270 µs on the H100 in the committed kernel table (7.2× the ``southwell`` update) and
+185 µs on an H200 (``.ci/probe-kernels.py``).
 Grouping is what pays (4.3×; the table basis alone gains 8 %); the rest is not the reads: eight
 vertices a thread with the cell's tricubic in power form (a third of the instructions) took
 307 µs on the H100. The scattered stores are the likely bound (unmeasured).
