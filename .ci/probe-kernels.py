@@ -1,11 +1,13 @@
 """The kernel table's device timings at chosen sizes, without the bench around them: the
 `southwell` update (random shot and directions: its time does not depend on them), the `nurbs`
-lattice in each thread order (cells, mesh), and a `mass_spring` surface substep (up to 1 M vertices).
+lattice in each thread order (cells, mesh; and cells storing in slot order, a diagnostic of the
+scattered stores' cost), and a `mass_spring` surface substep (up to 1 M vertices).
     python .ci/probe-kernels.py [cuda:0|cpu] [n_vertices ...]"""
 import sys
 import time
 
 import numpy as np
+import warp as wp
 
 from lungbench.contract import registry
 from lungbench.core.errors import SkipRun, UserError
@@ -33,6 +35,13 @@ for n in sizes:
     for order in ORDERS:
         s = registry.create("nurbs").device_lattice(mesh, dev, order).seconds_per_frame()
         line.append(f"nurbs[{order} order] {1e6 * s:.1f} us ({s / update:.2f}x update)")
+    # diagnostic: the cells kernel storing in slot order (coalesced; the positions land in the
+    # wrong slots), which isolates what the scattered stores back into mesh order cost
+    lattice = registry.create("nurbs").device_lattice(mesh, dev, "cells")
+    slot = np.arange(lattice.n_slots)
+    lattice.vertex = wp.array(np.where(slot < mesh.n_vertices, slot, -1).astype(np.int32), dtype=wp.int32, device=dev)
+    s = lattice.seconds_per_frame()
+    line.append(f"nurbs[cells, slot-order stores] {1e6 * s:.1f} us ({s / update:.2f}x)")
     if mesh.n_vertices <= 1000000:
         system = registry.create("mass_spring", structure="surface").network(mesh, scenarios.get("upright"))
         springs = DeviceSprings(system, dev)
