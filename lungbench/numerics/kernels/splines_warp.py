@@ -28,9 +28,11 @@ Two thread layouts (``DeviceLattice(order=...)``):
 Measured at 3 M vertices (the phantom): ``mesh`` order 872 µs on an H100 and on an H200 alike;
 ``cells`` 270 µs on the H100 in the committed kernel table (7.2× the ``southwell`` update) and
 185 µs on an H200 (``.ci/probe-kernels.py``).
-Grouping is what pays (4.3×; the table basis alone gains 8 %); the rest is not the reads: eight
-vertices a thread with the cell's tricubic in power form (a third of the instructions) took
-307 µs on the H100. The scattered stores are the likely bound (unmeasured).
+Grouping is what pays (3.3×; the table basis alone gains 8 %). Of the rest, the scattered
+stores back into mesh order cost more than half: storing in slot order (a diagnostic of
+``.ci/probe-kernels.py``) takes the H100 from 261 to 112 µs. The control reads are not the
+bound: eight vertices a thread with the cell's tricubic in power form (a third of the
+instructions) took 307 µs there.
 """
 from __future__ import annotations
 
