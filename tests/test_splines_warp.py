@@ -92,3 +92,17 @@ def test_frame_timing_runs(phantom, device):
     m = registry.create("nurbs")
     m.prepare(mesh, scenarios.get("upright"))
     assert DeviceLattice(mesh.vertices, m.patches, device).seconds_per_frame(frames=3, repeats=2) > 0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_lattice_order_slots_draw_the_same_triangles(phantom, device):
+    mesh = phantom("anatomical-pair:1000")
+    m = registry.create("nurbs")
+    m.prepare(mesh, scenarios.get("upright"))
+    lattice = DeviceLattice(mesh.vertices, m.patches, device, "lattice")
+    D = np.random.default_rng(8).normal(scale=5.0, size=(len(m.patches), lattice.n_control, 3))
+    in_mesh_order = lattice.positions(D)
+    in_slots = lattice.out.numpy()
+    assert np.array_equal(in_slots[lattice.slot_faces(mesh.faces)], in_mesh_order[mesh.faces])
+    with pytest.raises(ValueError, match="order='lattice'"):
+        DeviceLattice(mesh.vertices, m.patches, device, "cells").slot_faces(mesh.faces)

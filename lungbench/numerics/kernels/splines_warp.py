@@ -24,6 +24,13 @@ Two thread layouts (``DeviceLattice(order=...)``):
     the span's four polynomials (:func:`span_polynomials`, a 4×4 table a knot span) at the local
     parameter, with no division. Positions go back to their mesh slots (a scattered 12-byte
     store a vertex). They agree with ``mesh`` order to float32 rounding (the basis forms differ).
+``lattice`` (an option, not yet the default)
+    ``cells``' grouping, with each vertex's coordinates in its cell precomputed; each frame a
+    small kernel turns the control displacements into every cell's tricubic in power form
+    (:func:`cell_polynomials`, 64 coefficients a cell), and a thread evaluates it at four vertices
+    by nested Horner (no basis, no division). The positions stay on the device in the lattice's
+    own slot order, every store coalesced, and :meth:`DeviceLattice.slot_faces` remaps the faces
+    once for drawing them; :meth:`DeviceLattice.positions` gives them back in mesh order.
 
 Measured at 3 M vertices (the phantom): ``mesh`` order 872 µs on an H100 and on an H200 alike;
 ``cells`` 270 µs on the H100 in the committed kernel table (7.2× the ``southwell`` update) and
@@ -261,7 +268,98 @@ def cell_slots(cells: np.ndarray, per_thread: int = 4) -> np.ndarray:
     return slots
 
 
-ORDERS = ("cells", "mesh")
+mat43f = wp.types.matrix(shape=(4, 3), dtype=wp.float32)
+
+
+@wp.kernel
+def cell_polynomials(displacement: wp.array2d(dtype=wp.vec4f), table: wp.array3d(dtype=wp.float32), n: int,
+                     coef: wp.array2d(dtype=mat43f)):
+    """Each lattice cell's displacement as a tricubic in its local coordinates:
+    ``coef[cell, 4i + j][k] = Σ_abc T_a^i(s_u)·T_b^j(s_v)·T_c^k(s_w)·ΔP[s_u+a, s_v+b, s_w+c]``, the
+    coefficient of ``t_u^i t_v^j t_w^k`` (``T``: :func:`span_polynomials`; cell index
+    ``((lung·I + s_u)·I + s_v)·I + s_w``, ``I = n − 3``). One thread a ``(cell, i, j)``."""
+    cell, row = wp.tid()
+    intervals = n - 3
+    sw = cell % intervals
+    sv = (cell // intervals) % intervals
+    su = (cell // (intervals * intervals)) % intervals
+    patch = cell // (intervals * intervals * intervals)
+    i = row // 4
+    j = row % 4
+    c0 = wp.vec3f(0.0, 0.0, 0.0)
+    c1 = wp.vec3f(0.0, 0.0, 0.0)
+    c2 = wp.vec3f(0.0, 0.0, 0.0)
+    c3 = wp.vec3f(0.0, 0.0, 0.0)
+    for a in range(4):
+        for b in range(4):
+            weight = table[su, a, i] * table[sv, b, j]
+            base = ((su + a) * n + (sv + b)) * n + sw
+            for c in range(4):
+                q = displacement[patch, base + c]
+                d = weight * wp.vec3f(q[0], q[1], q[2])
+                c0 += table[sw, c, 0] * d
+                c1 += table[sw, c, 1] * d
+                c2 += table[sw, c, 2] * d
+                c3 += table[sw, c, 3] * d
+    m = mat43f()
+    m[0] = c0
+    m[1] = c1
+    m[2] = c2
+    m[3] = c3
+    coef[cell, row] = m
+
+
+@wp.func
+def horner(m: mat43f, t: float):
+    """``Σ_k t^k·m[k]``."""
+    return ((m[3] * t + m[2]) * t + m[1]) * t + m[0]
+
+
+@wp.kernel
+def ffd_update_lattice(rest: wp.array(dtype=wp.vec3f), local: wp.array(dtype=wp.vec3f), cell: wp.array(dtype=wp.int32),
+                       coef: wp.array2d(dtype=mat43f), out: wp.array(dtype=wp.vec3f)):
+    """Four slots of one cell a thread: the cell's tricubic (:func:`cell_polynomials`) by nested
+    Horner at each slot's local coordinates, each coefficient row read once for the four;
+    ``out[slot] = rest[slot] + value``, in the slots' own order."""
+    group = wp.tid()
+    c = cell[group]
+    s0 = 4 * group
+    t0 = local[s0]
+    t1 = local[s0 + 1]
+    t2 = local[s0 + 2]
+    t3 = local[s0 + 3]
+    x0 = wp.vec3f(0.0, 0.0, 0.0)
+    x1 = wp.vec3f(0.0, 0.0, 0.0)
+    x2 = wp.vec3f(0.0, 0.0, 0.0)
+    x3 = wp.vec3f(0.0, 0.0, 0.0)
+    for i in range(4):  # powers of t_u, highest first
+        a0 = wp.vec3f(0.0, 0.0, 0.0)
+        a1 = wp.vec3f(0.0, 0.0, 0.0)
+        a2 = wp.vec3f(0.0, 0.0, 0.0)
+        a3 = wp.vec3f(0.0, 0.0, 0.0)
+        for j in range(4):  # powers of t_v, highest first
+            m = coef[c, (3 - i) * 4 + (3 - j)]
+            a0 = a0 * t0[1] + horner(m, t0[2])
+            a1 = a1 * t1[1] + horner(m, t1[2])
+            a2 = a2 * t2[1] + horner(m, t2[2])
+            a3 = a3 * t3[1] + horner(m, t3[2])
+        x0 = x0 * t0[0] + a0
+        x1 = x1 * t1[0] + a1
+        x2 = x2 * t2[0] + a2
+        x3 = x3 * t3[0] + a3
+    out[s0] = rest[s0] + x0
+    out[s0 + 1] = rest[s0 + 1] + x1
+    out[s0 + 2] = rest[s0 + 2] + x2
+    out[s0 + 3] = rest[s0 + 3] + x3
+
+
+def local_coordinates(params: np.ndarray, cells: np.ndarray, intervals: int) -> np.ndarray:
+    """``(m, 3)``: each vertex's coordinates in its lattice cell (:func:`lattice_cells`), in [0, 1]."""
+    span = np.stack([cells // intervals ** 2 % intervals, cells // intervals % intervals, cells % intervals], axis=1)
+    return np.clip(np.asarray(params, dtype=float) * intervals - span, 0.0, 1.0)
+
+
+ORDERS = ("cells", "mesh", "lattice")
 
 
 class DeviceLattice:
@@ -299,21 +397,43 @@ class DeviceLattice:
             self.vertex = wp.array(slots.astype(np.int32), dtype=wp.int32, device=device)
             self.table = wp.array(span_polynomials(directions[0]).astype(np.float32), dtype=wp.mat44f, device=device)
             rest, params, lung = rest[source], params[source], lung[source]
+        elif self.order == "lattice":
+            cells = lattice_cells(params, lung, self.n - 3)
+            slots = cell_slots(cells)
+            last_real = np.maximum.accumulate(np.where(slots >= 0, np.arange(len(slots)), 0))
+            source = slots[last_real]  # a pad slot copies its cell's last vertex (each group starts with one)
+            self.n_slots = len(slots)
+            self.slot_of = np.empty(n_vertices, np.int64)  # the slot of each mesh vertex
+            self.slot_of[slots[slots >= 0]] = np.flatnonzero(slots >= 0)
+            self.cell = wp.array(cells[source[::4]].astype(np.int32), dtype=wp.int32, device=device)
+            self.local = wp.array(local_coordinates(params, cells, self.n - 3)[source].astype(np.float32),
+                                  dtype=wp.vec3f, device=device)
+            self.table = wp.array(span_polynomials(directions[0]).astype(np.float32), dtype=wp.float32, device=device)
+            self.coef = wp.zeros((len(patches) * (self.n - 3) ** 3, 16), dtype=mat43f, device=device)
+            rest = rest[source]
         self.params = wp.array(params, dtype=wp.vec3f, device=device)
         self.lung = wp.array(lung, dtype=wp.uint8, device=device)
         self.rest = wp.array(rest, dtype=wp.vec3f, device=device)
         # padded to 16 bytes a control point (aligned vector reads); the fourth lane stays 0
         self.displacement = wp.zeros((len(patches), self.n_control), dtype=wp.vec4f, device=device)
         self._padded = np.zeros((len(patches), self.n_control, 4), np.float32)
-        self.out = wp.empty(n_vertices, dtype=wp.vec3f, device=device)
+        self.out = wp.empty(self.n_slots if self.order == "lattice" else n_vertices, dtype=wp.vec3f, device=device)
 
     @property
     def bytes_per_frame(self) -> int:
         if self.order == "cells":  # slots: rest, parameters, lung, vertex index read; positions written
             return self.n_slots * (12 + 12 + 1 + 4) + self.n_vertices * 12
+        if self.order == "lattice":  # slots: rest, local coordinates read, positions written
+            return self.n_slots * (12 + 12 + 12) + len(self.cell) * 4
         return self.n_vertices * (12 + 12 + 1 + 12)  # the control points stay in cache
 
     def launch(self) -> None:
+        if self.order == "lattice":
+            wp.launch(cell_polynomials, dim=self.coef.shape, inputs=[self.displacement, self.table, self.n, self.coef],
+                      device=self.device)
+            wp.launch(ffd_update_lattice, dim=len(self.cell), inputs=[self.rest, self.local, self.cell, self.coef,
+                                                                       self.out], device=self.device)
+            return
         if self.order == "cells":
             wp.launch(ffd_update_cells, dim=self.n_slots // 4, inputs=[self.rest, self.params, self.lung,
                                                                         self.displacement, self.table, self.n,
@@ -335,7 +455,17 @@ class DeviceLattice:
         self._padded[..., :3] = displacement
         self.displacement.assign(self._padded)
         self.launch()
+        if self.order == "lattice":
+            return self.out.numpy()[self.slot_of]
         return self.out.numpy()
+
+    def slot_faces(self, faces: np.ndarray) -> np.ndarray:
+        """``faces`` (mesh vertex indices) as indices into the device positions of ``lattice``
+        order, which stay in the lattice's slot order: the index buffer a renderer draws them with,
+        remapped once."""
+        if self.order != "lattice":
+            raise ValueError(f"slot faces are for order='lattice'; this lattice is in {self.order} order")
+        return self.slot_of[np.asarray(faces)]
 
     def seconds_per_frame(self, frames: int = 100, repeats: int = 20) -> float:
         """Median device time of one evaluation, a graph of ``frames`` launches (CUDA events)."""
