@@ -39,7 +39,8 @@ Grouping is what pays (3.3×; the table basis alone gains 8 %). Of the rest, the
 stores back into mesh order cost more than half: storing in slot order (a diagnostic of
 ``.ci/probe-kernels.py``) takes the H100 from 261 to 112 µs. The control reads are not the
 bound: eight vertices a thread with the cell's tricubic in power form (a third of the
-instructions) took 307 µs there.
+instructions) took 307 µs there. ``lattice`` order, which does away with the scattered stores
+and evaluates the power form, took 81.2 µs (2.17× the update; probe, H100).
 """
 from __future__ import annotations
 
