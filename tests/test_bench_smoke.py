@@ -82,11 +82,11 @@ def test_scaling_gpu_part_runs_on_the_warp_cpu_device(tmp_path, monkeypatch):
     sizes = {"sizes": [255, 1000, 4000]}
     kernel = pd.DataFrame(scaling._kernel_rows({**cfg, **sizes, "kernel_max_seconds": 60.0}, None, tmp_path / "k1.csv"))
     parts = kernel.filter(like="wall_").iloc[0].sum()
-    assert parts == 10  # mesh, prepare, update, nurbs (2 orders: set-up and timing each), springs (2 set-up, 1 timing)
+    assert parts == 12  # mesh, prepare, update, nurbs (3 orders: set-up and timing each), springs (2 set-up, 1 timing)
     assert list(kernel.status) == ["ok", "ok", "skipped"]  # 1000 unpredicted; 4000 predicted from 1000
     assert f"would take about {parts * 4000 / 1000:.0f} s more" in kernel.reason.iloc[2]
     ticks = iter(range(10**6))
-    kernel = pd.DataFrame(scaling._kernel_rows({**cfg, **sizes, "kernel_max_seconds": 100.0}, None, tmp_path / "k2.csv"))
+    kernel = pd.DataFrame(scaling._kernel_rows({**cfg, **sizes, "kernel_max_seconds": 150.0}, None, tmp_path / "k2.csv"))
     assert list(kernel.status) == ["ok", "ok", "ok"]
     timed, left_out = scaling.read_kernel_table(tmp_path / "budget" / "kernel.csv")
     assert list(timed.n_vertices) == [255] and left_out[0].startswith("1,000 vertices: skipped")
