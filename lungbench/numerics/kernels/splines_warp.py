@@ -40,7 +40,8 @@ stores back into mesh order cost more than half: storing in slot order (a diagno
 ``.ci/probe-kernels.py``) takes the H100 from 261 to 112 µs. The control reads are not the
 bound: eight vertices a thread with the cell's tricubic in power form (a third of the
 instructions) took 307 µs there. ``lattice`` order, which does away with the scattered stores
-and evaluates the power form, took 81.2 µs (2.17× the update; probe, H100).
+and evaluates the power form, took 81.2 µs (2.17× the update; probe, H100). One thread a
+coefficient for the per-frame tricubics (16 000 threads instead of 4 000) did not help (82.3 µs).
 """
 from __future__ import annotations
 
@@ -274,12 +275,12 @@ mat43f = wp.types.matrix(shape=(4, 3), dtype=wp.float32)
 
 @wp.kernel
 def cell_polynomials(displacement: wp.array2d(dtype=wp.vec4f), table: wp.array3d(dtype=wp.float32), n: int,
-                     coef: wp.array3d(dtype=wp.vec3f)):
+                     coef: wp.array2d(dtype=mat43f)):
     """Each lattice cell's displacement as a tricubic in its local coordinates:
-    ``coef[cell, 4i + j, k] = Σ_abc T_a^i(s_u)·T_b^j(s_v)·T_c^k(s_w)·ΔP[s_u+a, s_v+b, s_w+c]``, the
+    ``coef[cell, 4i + j][k] = Σ_abc T_a^i(s_u)·T_b^j(s_v)·T_c^k(s_w)·ΔP[s_u+a, s_v+b, s_w+c]``, the
     coefficient of ``t_u^i t_v^j t_w^k`` (``T``: :func:`span_polynomials`; cell index
-    ``((lung·I + s_u)·I + s_v)·I + s_w``, ``I = n − 3``). One thread a coefficient."""
-    cell, row, k = wp.tid()
+    ``((lung·I + s_u)·I + s_v)·I + s_w``, ``I = n − 3``). One thread a ``(cell, i, j)``."""
+    cell, row = wp.tid()
     intervals = n - 3
     sw = cell % intervals
     sv = (cell // intervals) % intervals
@@ -287,15 +288,27 @@ def cell_polynomials(displacement: wp.array2d(dtype=wp.vec4f), table: wp.array3d
     patch = cell // (intervals * intervals * intervals)
     i = row // 4
     j = row % 4
-    total = wp.vec3f(0.0, 0.0, 0.0)
+    c0 = wp.vec3f(0.0, 0.0, 0.0)
+    c1 = wp.vec3f(0.0, 0.0, 0.0)
+    c2 = wp.vec3f(0.0, 0.0, 0.0)
+    c3 = wp.vec3f(0.0, 0.0, 0.0)
     for a in range(4):
         for b in range(4):
             weight = table[su, a, i] * table[sv, b, j]
             base = ((su + a) * n + (sv + b)) * n + sw
             for c in range(4):
                 q = displacement[patch, base + c]
-                total += (weight * table[sw, c, k]) * wp.vec3f(q[0], q[1], q[2])
-    coef[cell, row, k] = total
+                d = weight * wp.vec3f(q[0], q[1], q[2])
+                c0 += table[sw, c, 0] * d
+                c1 += table[sw, c, 1] * d
+                c2 += table[sw, c, 2] * d
+                c3 += table[sw, c, 3] * d
+    m = mat43f()
+    m[0] = c0
+    m[1] = c1
+    m[2] = c2
+    m[3] = c3
+    coef[cell, row] = m
 
 
 @wp.func
@@ -398,10 +411,7 @@ class DeviceLattice:
             self.local = wp.array(local_coordinates(params, cells, self.n - 3)[source].astype(np.float32),
                                   dtype=wp.vec3f, device=device)
             self.table = wp.array(span_polynomials(directions[0]).astype(np.float32), dtype=wp.float32, device=device)
-            # one thread a coefficient writes them; the evaluation reads a cell's row (4 of them) at once
-            self._coefficients = wp.zeros((len(patches) * (self.n - 3) ** 3, 16, 4), dtype=wp.vec3f, device=device)
-            self.coef = wp.array(ptr=self._coefficients.ptr, dtype=mat43f, shape=self._coefficients.shape[:2],
-                                 device=device, capacity=self._coefficients.capacity)
+            self.coef = wp.zeros((len(patches) * (self.n - 3) ** 3, 16), dtype=mat43f, device=device)
             rest = rest[source]
         self.params = wp.array(params, dtype=wp.vec3f, device=device)
         self.lung = wp.array(lung, dtype=wp.uint8, device=device)
@@ -421,8 +431,8 @@ class DeviceLattice:
 
     def launch(self) -> None:
         if self.order == "lattice":
-            wp.launch(cell_polynomials, dim=self._coefficients.shape,
-                      inputs=[self.displacement, self.table, self.n, self._coefficients], device=self.device)
+            wp.launch(cell_polynomials, dim=self.coef.shape, inputs=[self.displacement, self.table, self.n, self.coef],
+                      device=self.device)
             wp.launch(ffd_update_lattice, dim=len(self.cell), inputs=[self.rest, self.local, self.cell, self.coef,
                                                                        self.out], device=self.device)
             return
