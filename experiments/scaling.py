@@ -181,18 +181,15 @@ def _rival_kernels(cfg, mesh, update_s: float, wall: _Stopwatch) -> dict:
     from lungbench.numerics.kernels.springs_warp import DeviceSprings
     from lungbench.physiology import scenarios
 
-    lattice = wall.part("nurbs_setup", registry.create("nurbs").device_lattice, mesh, cfg["device"])
-    nurbs_s = wall.part("nurbs_timing", lattice.seconds_per_frame, frames=cfg["kernel_frames"],
-                        repeats=cfg["kernel_repeats"])
-    mesh_order = wall.part("nurbs_setup", registry.create("nurbs").device_lattice, mesh, cfg["device"], "mesh")
-    mesh_order_s = wall.part("nurbs_timing", mesh_order.seconds_per_frame, frames=cfg["kernel_frames"],
-                             repeats=cfg["kernel_repeats"])
-    lattice_order = wall.part("nurbs_setup", registry.create("nurbs").device_lattice, mesh, cfg["device"], "lattice")
-    lattice_order_s = wall.part("nurbs_timing", lattice_order.seconds_per_frame, frames=cfg["kernel_frames"],
-                                repeats=cfg["kernel_repeats"])
-    out = {"nurbs_lattice_s": nurbs_s, "nurbs_ratio_to_update": nurbs_s / update_s,
-           "nurbs_mesh_order_s": mesh_order_s, "nurbs_lattice_order_s": lattice_order_s,
-           "nurbs_lattice_order_ratio_to_update": lattice_order_s / update_s}
+    nurbs = registry.create("nurbs")
+    seconds = {}
+    for order in ("cells", "mesh", "lattice"):  # the default first
+        lattice = wall.part("nurbs_setup", nurbs.device_lattice, mesh, cfg["device"], order)
+        seconds[order] = wall.part("nurbs_timing", lattice.seconds_per_frame, frames=cfg["kernel_frames"],
+                                   repeats=cfg["kernel_repeats"])
+    out = {"nurbs_lattice_s": seconds["cells"], "nurbs_ratio_to_update": seconds["cells"] / update_s,
+           "nurbs_mesh_order_s": seconds["mesh"], "nurbs_lattice_order_s": seconds["lattice"],
+           "nurbs_lattice_order_ratio_to_update": seconds["lattice"] / update_s}
     if mesh.n_vertices <= cfg["substep_max_vertices"]:
         network = registry.create("mass_spring", structure="surface").network
         system = wall.part("springs_setup", network, mesh, scenarios.get("upright"))

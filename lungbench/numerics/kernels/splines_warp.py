@@ -355,6 +355,13 @@ def ffd_update_lattice(rest: wp.array(dtype=wp.vec3f), local: wp.array(dtype=wp.
     out[s0 + 3] = rest[s0 + 3] + x3
 
 
+def slot_sources(slots: np.ndarray) -> np.ndarray:
+    """The mesh vertex whose data fills each slot of :func:`cell_slots`: its own, or for a
+    padding slot its cell's last vertex (every group starts with a real one)."""
+    last_real = np.maximum.accumulate(np.where(slots >= 0, np.arange(len(slots)), 0))
+    return slots[last_real]
+
+
 def local_coordinates(params: np.ndarray, cells: np.ndarray, intervals: int) -> np.ndarray:
     """``(m, 3)``: each vertex's coordinates in its lattice cell (:func:`lattice_cells`), in [0, 1]."""
     span = np.stack([cells // intervals ** 2 % intervals, cells // intervals % intervals, cells % intervals], axis=1)
@@ -391,30 +398,28 @@ class DeviceLattice:
         self.n_control = len(patches[0].control)
         self.n_vertices = n_vertices
         rest = np.asarray(rest, np.float32)
-        if self.order == "cells":
-            slots = cell_slots(lattice_cells(params, lung, self.n - 3))
-            last_real = np.maximum.accumulate(np.where(slots >= 0, np.arange(len(slots)), 0))
-            source = slots[last_real]  # a pad slot copies its cell's last vertex (each group starts with one)
+        if self.order in ("cells", "lattice"):
+            cells = lattice_cells(params, lung, self.n - 3)
+            slots = cell_slots(cells)
+            source = slot_sources(slots)
             self.n_slots = len(slots)
+        if self.order == "cells":
             self.vertex = wp.array(slots.astype(np.int32), dtype=wp.int32, device=device)
             self.table = wp.array(span_polynomials(directions[0]).astype(np.float32), dtype=wp.mat44f, device=device)
             rest, params, lung = rest[source], params[source], lung[source]
-        elif self.order == "lattice":
-            cells = lattice_cells(params, lung, self.n - 3)
-            slots = cell_slots(cells)
-            last_real = np.maximum.accumulate(np.where(slots >= 0, np.arange(len(slots)), 0))
-            source = slots[last_real]  # a pad slot copies its cell's last vertex (each group starts with one)
-            self.n_slots = len(slots)
+        if self.order == "lattice":
             self.slot_of = np.empty(n_vertices, np.int64)  # the slot of each mesh vertex
             self.slot_of[slots[slots >= 0]] = np.flatnonzero(slots >= 0)
             self.cell = wp.array(cells[source[::4]].astype(np.int32), dtype=wp.int32, device=device)
             self.local = wp.array(local_coordinates(params, cells, self.n - 3)[source].astype(np.float32),
                                   dtype=wp.vec3f, device=device)
+            # the span polynomials as a plain 3-D table (the coefficient kernel indexes single entries)
             self.table = wp.array(span_polynomials(directions[0]).astype(np.float32), dtype=wp.float32, device=device)
             self.coef = wp.zeros((len(patches) * (self.n - 3) ** 3, 16), dtype=mat43f, device=device)
             rest = rest[source]
-        self.params = wp.array(params, dtype=wp.vec3f, device=device)
-        self.lung = wp.array(lung, dtype=wp.uint8, device=device)
+        else:  # the parameters and lung labels the kernel reads (lattice order reads local coordinates)
+            self.params = wp.array(params, dtype=wp.vec3f, device=device)
+            self.lung = wp.array(lung, dtype=wp.uint8, device=device)
         self.rest = wp.array(rest, dtype=wp.vec3f, device=device)
         # padded to 16 bytes a control point (aligned vector reads); the fourth lane stays 0
         self.displacement = wp.zeros((len(patches), self.n_control), dtype=wp.vec4f, device=device)
