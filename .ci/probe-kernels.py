@@ -1,7 +1,8 @@
 """The kernel table's device timings at chosen sizes, without the bench around them: the
 `southwell` update (random shot and directions: its time does not depend on them), the `nurbs`
-lattice in each thread order (cells, mesh; and cells storing in slot order, a diagnostic of the
-scattered stores' cost), and a `mass_spring` surface substep (up to 1 M vertices).
+lattice in each thread order (and two diagnostics: cells storing in slot order, for the scattered
+stores' cost; lattice order's two kernels apart), and a `mass_spring` surface substep (up to 1 M
+vertices).
     python .ci/probe-kernels.py [cuda:0|cpu] [n_vertices ...]"""
 import sys
 import time
@@ -12,8 +13,8 @@ import warp as wp
 from lungbench.contract import registry
 from lungbench.core.errors import SkipRun, UserError
 from lungbench.geometry.loading import load_mesh
-from lungbench.numerics.kernels.device_timing import time_update
-from lungbench.numerics.kernels.splines_warp import ORDERS
+from lungbench.numerics.kernels.device_timing import median_seconds_per_frame, replayable, time_update
+from lungbench.numerics.kernels.splines_warp import ORDERS, cell_polynomials, ffd_update_lattice
 from lungbench.numerics.kernels.springs_warp import DeviceSprings
 from lungbench.numerics.kernels.warp_runtime import check_device
 from lungbench.physiology import scenarios
@@ -42,6 +43,16 @@ for n in sizes:
     lattice.vertex = wp.array(np.where(slot < mesh.n_vertices, slot, -1).astype(np.int32), dtype=wp.int32, device=dev)
     s = lattice.seconds_per_frame()
     line.append(f"nurbs[cells, slot-order stores] {1e6 * s:.1f} us ({s / update:.2f}x)")
+    # diagnostic: lattice order's two kernels apart (the per-frame cell polynomials, the evaluation)
+    lattice = registry.create("nurbs").device_lattice(mesh, dev, "lattice")
+    for part, kernel, inputs, dim in [
+            ("cell polynomials", cell_polynomials, [lattice.displacement, lattice.table, lattice.n, lattice.rest_coef,
+                                                    lattice.coef], (lattice.coef.shape[0], 16)),
+            ("evaluation", ffd_update_lattice, [lattice.local, lattice.cell, lattice.coef, lattice.out],
+             lattice.n_slots // 4)]:
+        s = median_seconds_per_frame(replayable(dev, lambda: [wp.launch(kernel, dim=dim, inputs=inputs, device=dev)
+                                                              for _ in range(100)]), dev, 100, 20)
+        line.append(f"nurbs[lattice order, {part} only] {1e6 * s:.1f} us")
     if mesh.n_vertices <= 1000000:
         system = registry.create("mass_spring", structure="surface").network(mesh, scenarios.get("upright"))
         springs = DeviceSprings(system, dev)

@@ -178,18 +178,18 @@ def _rival_kernels(cfg, mesh, update_s: float, wall: _Stopwatch) -> dict:
     substeps, one captured graph at 256; up to ``substep_max_vertices``, the network's build is
     host work)."""
     from lungbench.contract import registry
+    from lungbench.numerics.kernels.splines_warp import ORDERS
     from lungbench.numerics.kernels.springs_warp import DeviceSprings
     from lungbench.physiology import scenarios
 
     nurbs = registry.create("nurbs")
     seconds = {}
-    for order in ("cells", "mesh", "lattice"):  # the default first
+    for order in ORDERS:  # the default (lattice order, positions kept on the device) first
         lattice = wall.part("nurbs_setup", nurbs.device_lattice, mesh, cfg["device"], order)
         seconds[order] = wall.part("nurbs_timing", lattice.seconds_per_frame, frames=cfg["kernel_frames"],
                                    repeats=cfg["kernel_repeats"])
-    out = {"nurbs_lattice_s": seconds["cells"], "nurbs_ratio_to_update": seconds["cells"] / update_s,
-           "nurbs_mesh_order_s": seconds["mesh"], "nurbs_lattice_order_s": seconds["lattice"],
-           "nurbs_lattice_order_ratio_to_update": seconds["lattice"] / update_s}
+    out = {"nurbs_lattice_s": seconds["lattice"], "nurbs_ratio_to_update": seconds["lattice"] / update_s,
+           "nurbs_cells_order_s": seconds["cells"], "nurbs_mesh_order_s": seconds["mesh"]}
     if mesh.n_vertices <= cfg["substep_max_vertices"]:
         network = registry.create("mass_spring", structure="surface").network
         system = wall.part("springs_setup", network, mesh, scenarios.get("upright"))
@@ -363,8 +363,8 @@ def read_kernel_table(path: Path) -> tuple[pd.DataFrame, list[str]]:
 def _kernel_section(kernel_rows, left_out=()) -> list[str]:
     k = kernel_rows.copy()
     for col in ("precombined_s", "memcpy_same_bytes_s", "copy_kernel_same_bytes_s", "paper_form_s",
-                "paper_copy_same_bytes_s", "interactive_frame_s", "nurbs_lattice_s", "nurbs_mesh_order_s",
-                "nurbs_lattice_order_s", "spring_substep_s"):
+                "paper_copy_same_bytes_s", "interactive_frame_s", "nurbs_lattice_s", "nurbs_cells_order_s",
+                "nurbs_mesh_order_s", "spring_substep_s"):
         if col in k:  # rows of an older run may lack the copy-kernel baseline
             k[col[:-2] + "_us"] = k[col] * 1e6
     k["n_vertices"] = k.n_vertices.map("{:,}".format)
@@ -410,16 +410,18 @@ def _rival_kernel_section(k) -> list[str]:
     if "nurbs_lattice_us" not in k:
         return []
     cols = [c for c in ("n_vertices", "precombined_us", "nurbs_lattice_us", "nurbs_ratio_to_update",
-                        "nurbs_mesh_order_us", "nurbs_lattice_order_us", "nurbs_lattice_order_ratio_to_update",
-                        "n_springs", "spring_substep_us", "substeps_per_s") if c in k]
+                        "nurbs_cells_order_us", "nurbs_mesh_order_us", "n_springs", "spring_substep_us",
+                        "substeps_per_s") if c in k]
     lines = ["### The rivals' kernels on the device, same run", "", k[cols].to_markdown(index=False, floatfmt=".3g"), "",
-             "`nurbs_lattice`: the `nurbs` lattice (its default grid and degree) evaluated at every vertex, the "
-             "basis computed in the kernel from each vertex's parameters, the vertices grouped by lattice cell "
-             "(four of one cell a thread), a graph of frames as above; `nurbs_ratio_to_update` is against the "
-             "`southwell` update (`precombined`) of the same row; `nurbs_mesh_order`: the same lattice with one "
-             "thread a vertex in mesh order. " + ("`nurbs_lattice_order`: the positions kept in the lattice's own "
-             "vertex order (coalesced stores; the faces remapped once for drawing), each cell's tricubic made "
-             "per frame on the device in power form (`order=\"lattice\"`). " if "nurbs_lattice_order_us" in k else "") +
+             "`nurbs_lattice`: the `nurbs` lattice (its default grid and degree) evaluated at every vertex each "
+             "frame, a graph of frames as above, in its default thread order (`order=\"lattice\"`): every "
+             "cell's tricubic made from the moved control points on the device in power form, then evaluated "
+             "at four vertices of one cell a thread, the positions kept in the lattice's own vertex order "
+             "(contiguous loads and stores; the faces remapped once for drawing); `nurbs_ratio_to_update` is "
+             "against the `southwell` update (`precombined`) of the same row. `nurbs_cells_order`: the same "
+             "evaluation with the positions stored back in mesh order (the basis from span polynomials, four "
+             "vertices of one cell a thread: what the method's frame runs); `nurbs_mesh_order`: one thread a "
+             "vertex in mesh order. "
              "`spring_substep`: one explicit `mass_spring` substep of its surface network (springs on the "
              "edges, bending and recoil springs; `n_springs`), fused kernels with the volume reduction and the "
              "pressure controller on the device, a graph of substeps timed with CUDA events."]

@@ -175,7 +175,8 @@ class Nurbs(Method):
         if p["backend"] == "warp":
             from lungbench.numerics.kernels.splines_warp import DeviceLattice
 
-            self.lattice = DeviceLattice(mesh.vertices, self.patches, p["device"])
+            # cells order: the frame goes back to the host in mesh order (lattice order would need a gather)
+            self.lattice = DeviceLattice(mesh.vertices, self.patches, p["device"], order="cells")
             self._rest = mesh.vertices
 
     def _control_motion(self, mesh, scenario, patch, label, points) -> np.ndarray:
@@ -204,7 +205,7 @@ class Nurbs(Method):
         seen = support > 1e-12 * support.max()
         return np.where(seen, weighted / np.where(seen, support, 1.0), at_point)
 
-    def device_lattice(self, mesh, device: str, order: str = "cells"):
+    def device_lattice(self, mesh, device: str, order: str = "lattice"):
         """The lattices of this method's parameters around each lung of ``mesh`` on a Warp
         ``device``, without preparing the method (no host basis: for timing the evaluation);
         ``order`` is :class:`~lungbench.numerics.kernels.splines_warp.DeviceLattice`'s thread layout."""

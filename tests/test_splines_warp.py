@@ -102,7 +102,33 @@ def test_lattice_order_slots_draw_the_same_triangles(phantom, device):
     lattice = DeviceLattice(mesh.vertices, m.patches, device, "lattice")
     D = np.random.default_rng(8).normal(scale=5.0, size=(len(m.patches), lattice.n_control, 3))
     in_mesh_order = lattice.positions(D)
-    in_slots = lattice.out.numpy()
+    in_slots = lattice.slot_positions()
     assert np.array_equal(in_slots[lattice.slot_faces(mesh.faces)], in_mesh_order[mesh.faces])
     with pytest.raises(ValueError, match="order='lattice'"):
         DeviceLattice(mesh.vertices, m.patches, device, "cells").slot_faces(mesh.faces)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_lattice_order_evaluates_the_rest_lattice_to_the_rest_mesh(phantom, device):
+    # lattice order reads no rest positions: it evaluates the whole moved lattice, whose rest
+    # form (control points at the Greville abscissae) maps every vertex to itself
+    mesh = phantom("anatomical-pair:1000")
+    m = registry.create("nurbs")
+    m.prepare(mesh, scenarios.get("upright"))
+    lattice = DeviceLattice(mesh.vertices, m.patches, device, "lattice")
+    got = lattice.positions(np.zeros((len(m.patches), lattice.n_control, 3)))
+    assert np.abs(got - mesh.vertices).max() < F32 * np.ptp(mesh.vertices, axis=0).max()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("order", ORDERS)
+def test_positions_are_not_overwritten_by_the_next_evaluation(phantom, device, order):
+    mesh = phantom("phantom:255")
+    m = registry.create("nurbs")
+    m.prepare(mesh, scenarios.get("upright"))
+    lattice = DeviceLattice(mesh.vertices, m.patches, device, order)
+    D = np.random.default_rng(4).normal(scale=5.0, size=(len(m.patches), lattice.n_control, 3))
+    first = lattice.positions(D)
+    kept = first.copy()
+    lattice.positions(-D)
+    assert np.array_equal(first, kept)

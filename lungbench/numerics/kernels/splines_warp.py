@@ -1,8 +1,8 @@
-"""Warp kernel of the ``nurbs`` per-frame evaluation: the free-form-deformation lattice evaluated
+"""Warp kernels of the ``nurbs`` per-frame evaluation: the free-form-deformation lattice evaluated
 at every vertex from its fixed parameters, ``x = x⁰ + Σ_k B_k(u, v, w)·ΔP_k``.
 
-The basis is not stored (``(p+1)³`` = 64 values and indices a vertex at degree 3, 768 bytes):
-each thread reads its vertex's three float32 knot parameters and its lung's index, computes the
+The basis is never stored (``(p+1)³`` = 64 values and indices a vertex at degree 3, 768 bytes).
+In ``mesh`` order (below) each thread reads its vertex's three float32 knot parameters and its lung's index, computes the
 ``p + 1`` non-zero B-spline values per direction on the fly (Cox–de Boor on the clamped uniform
 knot vector of :class:`lungbench.numerics.splines.Direction`) and sums the tensor product over
 the lung's control displacements, which stay in cache. Bytes a vertex: 12 (rest) + 12
@@ -11,37 +11,46 @@ the lung's control displacements, which stay in cache. Bytes a vertex: 12 (rest)
 constant (unrolled, the basis in registers) and reads each control point as one 16-byte vector
 (the displacements are padded to four lanes). Runs on Warp's ``cpu`` device (CI) and on ``cuda``.
 
-Two thread layouts (``DeviceLattice(order=...)``):
+Three thread layouts (``DeviceLattice(order=...)``):
 
+``lattice`` (the default at degree 3: the form a renderer draws from)
+    The vertices grouped by lattice cell (mesh order inside a cell), each cell's group padded
+    to whole warps (:data:`LATTICE_CHUNK` slots; a padding slot repeats its cell's last vertex),
+    with each vertex's coordinates in its cell precomputed. Each frame a small kernel turns the
+    moved control points into every cell's tricubic in power form (:func:`cell_polynomials`: the
+    rest lattice's polynomial, made once on the host in float64, plus the displacement's), and a
+    thread evaluates it at four vertices of one cell by nested Horner (no basis, no division).
+    It evaluates the whole moved lattice, ``x = Σ_k B_k·(P⁰_k + ΔP_k)``, as NCAT/XCAT evaluate
+    their splines, so no rest positions are read: the rest lattice reproduces the rest mesh to
+    float32 rounding (the power form in float32 adds up to about 1e-6 of the lung's size under
+    random control motion). The positions stay on the device in the lattice's own slot order,
+    every load and store contiguous across a warp's lanes, and :meth:`DeviceLattice.slot_faces`
+    remaps the faces once for drawing them; :meth:`DeviceLattice.positions` gives them back in
+    mesh order (a host gather). Bytes a vertex: 12 read, 12 written.
+``cells`` (the ``nurbs`` method's host frame, which needs mesh order)
+    The vertices grouped by lattice cell (each group padded to a multiple of four slots), four
+    of one cell a thread: each control point is read once for the four, every lane of a warp
+    reading the same one, and the basis comes from the span's four polynomials
+    (:func:`span_polynomials`, a 4×4 table a knot span) at the local parameter, with no
+    division. Positions go back to their mesh slots (a scattered 12-byte store a vertex), as
+    ``x⁰ + Σ B·ΔP``.
 ``mesh``
     One thread a vertex, in mesh order, the basis by the recurrence above. A warp's 32 vertices
     then lie in many lattice cells (about 14 on the phantoms, whose vertices run round the lung
     ring by ring), so each of the 64 control reads fetches many different points.
-``cells`` (the default at degree 3)
-    The vertices grouped by lattice cell (mesh order inside a cell; each group padded to a
-    multiple of four slots with idle copies), four of one cell a thread: each control point is
-    read once for the four, every lane of a warp reading the same one, and the basis comes from
-    the span's four polynomials (:func:`span_polynomials`, a 4×4 table a knot span) at the local
-    parameter, with no division. Positions go back to their mesh slots (a scattered 12-byte
-    store a vertex). They agree with ``mesh`` order to float32 rounding (the basis forms differ).
-``lattice`` (an option, not yet the default)
-    ``cells``' grouping, with each vertex's coordinates in its cell precomputed; each frame a
-    small kernel turns the control displacements into every cell's tricubic in power form
-    (:func:`cell_polynomials`, 64 coefficients a cell), and a thread evaluates it at four vertices
-    by nested Horner (no basis, no division). The positions stay on the device in the lattice's
-    own slot order, every store coalesced, and :meth:`DeviceLattice.slot_faces` remaps the faces
-    once for drawing them; :meth:`DeviceLattice.positions` gives them back in mesh order.
+
+The orders agree to float32 rounding (the basis forms differ).
 
 Measured at 3 M vertices (the phantom): ``mesh`` order 872 µs on an H100 and on an H200 alike;
-``cells`` 270 µs on the H100 in the committed kernel table (7.2× the ``southwell`` update) and
-185 µs on an H200 (``.ci/probe-kernels.py``).
-Grouping is what pays (3.3×; the table basis alone gains 8 %). Of the rest, the scattered
-stores back into mesh order cost more than half: storing in slot order (a diagnostic of
-``.ci/probe-kernels.py``) takes the H100 from 261 to 112 µs. The control reads are not the
-bound: eight vertices a thread with the cell's tricubic in power form (a third of the
-instructions) took 307 µs there. ``lattice`` order, which does away with the scattered stores
-and evaluates the power form, took 81.2 µs (2.17× the update; probe, H100). One thread a
-coefficient for the per-frame tricubics (16 000 threads instead of 4 000) did not help (82.3 µs).
+``cells`` 270 µs on the H100 (7.2× the ``southwell`` update) and 185 µs on an H200. Grouping
+pays 3.3×; of the rest, the scattered stores back into mesh order cost more than half (storing
+in slot order takes the H100 from 261 to 112 µs). In ``lattice`` order, what bound the
+evaluation was the L1 traffic, not the arithmetic: with a thread's four slots adjacent, each of
+its coordinate loads and position stores spans 12 cache lines a warp instruction; with the
+slots a warp apart (the layout above) it spans one to three, and the evaluation went from
+86.1 to 46.3 µs on an H200, where the update takes 30.2 µs; the per-frame cell polynomials
+add 6.8 µs (``.ci/probe-kernels.py``). Tried and dropped: eight vertices a thread (slower in
+both layouts), one thread a coefficient for the cell polynomials (no gain).
 """
 from __future__ import annotations
 
@@ -257,12 +266,13 @@ def lattice_cells(params: np.ndarray, lung: np.ndarray, intervals: int) -> np.nd
     return ((lung.astype(np.int64) * intervals + span[:, 0]) * intervals + span[:, 1]) * intervals + span[:, 2]
 
 
-def cell_slots(cells: np.ndarray, per_thread: int = 4) -> np.ndarray:
+def cell_slots(cells: np.ndarray, group: int = 4) -> np.ndarray:
     """``(slots,)``: the mesh vertex in each kernel slot, grouped by cell (mesh order inside a
-    cell), each cell's group padded with ``-1`` to a multiple of ``per_thread``."""
+    cell), each cell's group padded with ``-1`` to a multiple of ``group`` (the slots a thread
+    takes in ``cells`` order, a warp in ``lattice`` order)."""
     order = np.argsort(cells, kind="stable")
     _, counts = np.unique(cells[order], return_counts=True)
-    padded = -(-counts // per_thread) * per_thread
+    padded = -(-counts // group) * group
     slots = np.full(int(padded.sum()), -1, np.int64)
     starts = np.concatenate([[0], np.cumsum(padded)[:-1]])
     offsets = np.arange(len(order)) - np.repeat(np.cumsum(counts) - counts, counts)
@@ -270,16 +280,16 @@ def cell_slots(cells: np.ndarray, per_thread: int = 4) -> np.ndarray:
     return slots
 
 
-mat43f = wp.types.matrix(shape=(4, 3), dtype=wp.float32)
-
-
 @wp.kernel
 def cell_polynomials(displacement: wp.array2d(dtype=wp.vec4f), table: wp.array3d(dtype=wp.float32), n: int,
-                     coef: wp.array2d(dtype=mat43f)):
-    """Each lattice cell's displacement as a tricubic in its local coordinates:
-    ``coef[cell, 4i + j][k] = Σ_abc T_a^i(s_u)·T_b^j(s_v)·T_c^k(s_w)·ΔP[s_u+a, s_v+b, s_w+c]``, the
-    coefficient of ``t_u^i t_v^j t_w^k`` (``T``: :func:`span_polynomials`; cell index
-    ``((lung·I + s_u)·I + s_v)·I + s_w``, ``I = n − 3``). One thread a ``(cell, i, j)``."""
+                     rest: wp.array2d(dtype=wp.vec4f), coef: wp.array2d(dtype=wp.vec4f)):
+    """Each lattice cell's moved lattice as a tricubic in its local coordinates: ``rest`` (the
+    rest lattice's polynomial, :func:`rest_cell_polynomials`) plus the displacement's,
+    ``Σ_abc T_a^i(s_u)·T_b^j(s_v)·T_c^k(s_w)·ΔP[s_u+a, s_v+b, s_w+c]`` (``T``:
+    :func:`span_polynomials`; cell index ``((lung·I + s_u)·I + s_v)·I + s_w``, ``I = n − 3``).
+    ``coef[cell, 3(4i + j) + axis][k]`` is the coefficient of ``t_u^i t_v^j t_w^k`` of
+    coordinate ``axis`` (the four powers of ``t_w`` in one 16-byte vector). One thread a
+    ``(cell, i, j)``."""
     cell, row = wp.tid()
     intervals = n - 3
     sw = cell % intervals
@@ -303,33 +313,59 @@ def cell_polynomials(displacement: wp.array2d(dtype=wp.vec4f), table: wp.array3d
                 c1 += table[sw, c, 1] * d
                 c2 += table[sw, c, 2] * d
                 c3 += table[sw, c, 3] * d
-    m = mat43f()
-    m[0] = c0
-    m[1] = c1
-    m[2] = c2
-    m[3] = c3
-    coef[cell, row] = m
+    for axis in range(3):
+        coef[cell, 3 * row + axis] = rest[cell, 3 * row + axis] + wp.vec4f(c0[axis], c1[axis], c2[axis], c3[axis])
+
+
+def rest_cell_polynomials(patches, table: np.ndarray) -> np.ndarray:
+    """``(cells, 48, 4)``: :func:`cell_polynomials`' layout for the rest lattices (float64 on the
+    host, once: the cell origins are large numbers, their higher powers cancel to zero)."""
+    n = patches[0].directions[0].n
+    intervals = n - 3
+    out = np.empty((len(patches), intervals, intervals, intervals, 4, 4, 3, 4))
+    for label, patch in enumerate(patches):
+        P = np.asarray(patch.control, float).reshape(n, n, n, 3)
+        for su in range(intervals):
+            for sv in range(intervals):
+                for sw in range(intervals):
+                    block = P[su:su + 4, sv:sv + 4, sw:sw + 4]
+                    out[label, su, sv, sw] = np.einsum("ai,bj,ck,abcx->ijxk", table[su], table[sv], table[sw], block)
+    return out.reshape(-1, 48, 4)
 
 
 @wp.func
-def horner(m: mat43f, t: float):
-    """``Σ_k t^k·m[k]``."""
-    return ((m[3] * t + m[2]) * t + m[1]) * t + m[0]
+def horner_row(coef: wp.array2d(dtype=wp.vec4f), c: int, r: int, t: float):
+    """Row ``r`` of cell ``c`` (its three coordinates' cubics in ``t_w``) at ``t_w = t``."""
+    x = coef[c, 3 * r]
+    y = coef[c, 3 * r + 1]
+    z = coef[c, 3 * r + 2]
+    return wp.vec3f(((x[3] * t + x[2]) * t + x[1]) * t + x[0], ((y[3] * t + y[2]) * t + y[1]) * t + y[0],
+                    ((z[3] * t + z[2]) * t + z[1]) * t + z[0])
+
+
+LANES = 32  # threads a warp
+LATTICE_CHUNK = 4 * LANES  # lattice order: slots a warp, all of one cell
 
 
 @wp.kernel
-def ffd_update_lattice(rest: wp.array(dtype=wp.vec3f), local: wp.array(dtype=wp.vec3f), cell: wp.array(dtype=wp.int32),
-                       coef: wp.array2d(dtype=mat43f), out: wp.array(dtype=wp.vec3f)):
+def ffd_update_lattice(local: wp.array2d(dtype=wp.float32), cell: wp.array(dtype=wp.int32),
+                       coef: wp.array2d(dtype=wp.vec4f), out: wp.array(dtype=wp.vec3f)):
     """Four slots of one cell a thread: the cell's tricubic (:func:`cell_polynomials`) by nested
-    Horner at each slot's local coordinates, each coefficient row read once for the four;
-    ``out[slot] = rest[slot] + value``, in the slots' own order."""
-    group = wp.tid()
-    c = cell[group]
-    s0 = 4 * group
-    t0 = local[s0]
-    t1 = local[s0 + 1]
-    t2 = local[s0 + 2]
-    t3 = local[s0 + 3]
+    Horner at each slot's local coordinates, each coefficient read once for the four. A warp
+    holds a chunk of :data:`LATTICE_CHUNK` slots of one cell, and a thread the slots ``LANES``
+    apart in it, so that every load and store of a warp is contiguous across its lanes (``local``:
+    the slots' ``t_u, t_v, t_w`` as three rows; ``cell``: each chunk's cell)."""
+    t = wp.tid()
+    chunk = t // LANES
+    s0 = chunk * LATTICE_CHUNK + (t - chunk * LANES)
+    s1 = s0 + LANES
+    s2 = s1 + LANES
+    s3 = s2 + LANES
+    c = cell[chunk]
+    u0, v0, w0 = local[0, s0], local[1, s0], local[2, s0]
+    u1, v1, w1 = local[0, s1], local[1, s1], local[2, s1]
+    u2, v2, w2 = local[0, s2], local[1, s2], local[2, s2]
+    u3, v3, w3 = local[0, s3], local[1, s3], local[2, s3]
     x0 = wp.vec3f(0.0, 0.0, 0.0)
     x1 = wp.vec3f(0.0, 0.0, 0.0)
     x2 = wp.vec3f(0.0, 0.0, 0.0)
@@ -340,19 +376,19 @@ def ffd_update_lattice(rest: wp.array(dtype=wp.vec3f), local: wp.array(dtype=wp.
         a2 = wp.vec3f(0.0, 0.0, 0.0)
         a3 = wp.vec3f(0.0, 0.0, 0.0)
         for j in range(4):  # powers of t_v, highest first
-            m = coef[c, (3 - i) * 4 + (3 - j)]
-            a0 = a0 * t0[1] + horner(m, t0[2])
-            a1 = a1 * t1[1] + horner(m, t1[2])
-            a2 = a2 * t2[1] + horner(m, t2[2])
-            a3 = a3 * t3[1] + horner(m, t3[2])
-        x0 = x0 * t0[0] + a0
-        x1 = x1 * t1[0] + a1
-        x2 = x2 * t2[0] + a2
-        x3 = x3 * t3[0] + a3
-    out[s0] = rest[s0] + x0
-    out[s0 + 1] = rest[s0 + 1] + x1
-    out[s0 + 2] = rest[s0 + 2] + x2
-    out[s0 + 3] = rest[s0 + 3] + x3
+            r = (3 - i) * 4 + (3 - j)
+            a0 = a0 * v0 + horner_row(coef, c, r, w0)
+            a1 = a1 * v1 + horner_row(coef, c, r, w1)
+            a2 = a2 * v2 + horner_row(coef, c, r, w2)
+            a3 = a3 * v3 + horner_row(coef, c, r, w3)
+        x0 = x0 * u0 + a0
+        x1 = x1 * u1 + a1
+        x2 = x2 * u2 + a2
+        x3 = x3 * u3 + a3
+    out[s0] = x0
+    out[s1] = x1
+    out[s2] = x2
+    out[s3] = x3
 
 
 def slot_sources(slots: np.ndarray) -> np.ndarray:
@@ -368,14 +404,15 @@ def local_coordinates(params: np.ndarray, cells: np.ndarray, intervals: int) -> 
     return np.clip(np.asarray(params, dtype=float) * intervals - span, 0.0, 1.0)
 
 
-ORDERS = ("cells", "mesh", "lattice")
+ORDERS = ("lattice", "cells", "mesh")
 
 
 class DeviceLattice:
     """The ``nurbs`` volume lattices of a mesh on a Warp device (one lattice a lung); ``order`` is
-    the thread layout (module docstring; ``cells`` needs degree 3, other degrees use ``mesh``)."""
+    the thread layout (module docstring; ``lattice`` and ``cells`` need degree 3, other degrees
+    use ``mesh``)."""
 
-    def __init__(self, rest: np.ndarray, patches, device: str, order: str = "cells"):
+    def __init__(self, rest: np.ndarray, patches, device: str, order: str = "lattice"):
         if order not in ORDERS:
             raise ValueError(f"order must be one of {', '.join(ORDERS)}; got {order!r}")
         self.device = device = check_device(device)
@@ -400,7 +437,7 @@ class DeviceLattice:
         rest = np.asarray(rest, np.float32)
         if self.order in ("cells", "lattice"):
             cells = lattice_cells(params, lung, self.n - 3)
-            slots = cell_slots(cells)
+            slots = cell_slots(cells, LATTICE_CHUNK if self.order == "lattice" else 4)
             source = slot_sources(slots)
             self.n_slots = len(slots)
         if self.order == "cells":
@@ -410,17 +447,20 @@ class DeviceLattice:
         if self.order == "lattice":
             self.slot_of = np.empty(n_vertices, np.int64)  # the slot of each mesh vertex
             self.slot_of[slots[slots >= 0]] = np.flatnonzero(slots >= 0)
-            self.cell = wp.array(cells[source[::4]].astype(np.int32), dtype=wp.int32, device=device)
-            self.local = wp.array(local_coordinates(params, cells, self.n - 3)[source].astype(np.float32),
-                                  dtype=wp.vec3f, device=device)
+            self.cell = wp.array(cells[source[::LATTICE_CHUNK]].astype(np.int32), dtype=wp.int32, device=device)
+            local = local_coordinates(params, cells, self.n - 3)[source].astype(np.float32)
+            self.local = wp.array(np.ascontiguousarray(local.T), dtype=wp.float32, device=device)  # t_u, t_v, t_w rows
+            table = span_polynomials(directions[0])
             # the span polynomials as a plain 3-D table (the coefficient kernel indexes single entries)
-            self.table = wp.array(span_polynomials(directions[0]).astype(np.float32), dtype=wp.float32, device=device)
-            self.coef = wp.zeros((len(patches) * (self.n - 3) ** 3, 16), dtype=mat43f, device=device)
-            rest = rest[source]
+            self.table = wp.array(table.astype(np.float32), dtype=wp.float32, device=device)
+            self.rest_coef = wp.array(rest_cell_polynomials(patches, table).astype(np.float32), dtype=wp.vec4f,
+                                      device=device)
+            self.coef = wp.empty_like(self.rest_coef)
         else:  # the parameters and lung labels the kernel reads (lattice order reads local coordinates)
             self.params = wp.array(params, dtype=wp.vec3f, device=device)
             self.lung = wp.array(lung, dtype=wp.uint8, device=device)
-        self.rest = wp.array(rest, dtype=wp.vec3f, device=device)
+        if self.order != "lattice":  # lattice order evaluates the whole moved lattice: no rest positions read
+            self.rest = wp.array(rest, dtype=wp.vec3f, device=device)
         # padded to 16 bytes a control point (aligned vector reads); the fourth lane stays 0
         self.displacement = wp.zeros((len(patches), self.n_control), dtype=wp.vec4f, device=device)
         self._padded = np.zeros((len(patches), self.n_control, 4), np.float32)
@@ -430,16 +470,16 @@ class DeviceLattice:
     def bytes_per_frame(self) -> int:
         if self.order == "cells":  # slots: rest, parameters, lung, vertex index read; positions written
             return self.n_slots * (12 + 12 + 1 + 4) + self.n_vertices * 12
-        if self.order == "lattice":  # slots: rest, local coordinates read, positions written
-            return self.n_slots * (12 + 12 + 12) + len(self.cell) * 4
+        if self.order == "lattice":  # slots: local coordinates read, positions written; cell polynomials
+            return self.n_slots * (12 + 12) + len(self.cell) * 4 + 3 * self.coef.shape[0] * self.coef.shape[1] * 16
         return self.n_vertices * (12 + 12 + 1 + 12)  # the control points stay in cache
 
     def launch(self) -> None:
         if self.order == "lattice":
-            wp.launch(cell_polynomials, dim=self.coef.shape, inputs=[self.displacement, self.table, self.n, self.coef],
+            wp.launch(cell_polynomials, dim=(self.coef.shape[0], 16),
+                      inputs=[self.displacement, self.table, self.n, self.rest_coef, self.coef], device=self.device)
+            wp.launch(ffd_update_lattice, dim=self.n_slots // 4, inputs=[self.local, self.cell, self.coef, self.out],
                       device=self.device)
-            wp.launch(ffd_update_lattice, dim=len(self.cell), inputs=[self.rest, self.local, self.cell, self.coef,
-                                                                       self.out], device=self.device)
             return
         if self.order == "cells":
             wp.launch(ffd_update_cells, dim=self.n_slots // 4, inputs=[self.rest, self.params, self.lung,
@@ -463,7 +503,14 @@ class DeviceLattice:
         self.displacement.assign(self._padded)
         self.launch()
         if self.order == "lattice":
-            return self.out.numpy()[self.slot_of]
+            return self.slot_positions()[self.slot_of]
+        positions = self.out.numpy()
+        # on the cpu device that is a view of the output, which the next call overwrites
+        return positions.copy() if self.device == "cpu" else positions
+
+    def slot_positions(self) -> np.ndarray:
+        """``(slots, 3)``: the last evaluation's positions in ``lattice`` order's slot order (as the
+        device holds them; a padding slot repeats its cell's last vertex)."""
         return self.out.numpy()
 
     def slot_faces(self, faces: np.ndarray) -> np.ndarray:
