@@ -41,16 +41,17 @@ Three thread layouts (``DeviceLattice(order=...)``):
 
 The orders agree to float32 rounding (the basis forms differ).
 
-Measured at 3 M vertices (the phantom): ``mesh`` order 872 µs on an H100 and on an H200 alike;
-``cells`` 270 µs on the H100 (7.2× the ``southwell`` update) and 185 µs on an H200. Grouping
-pays 3.3×; of the rest, the scattered stores back into mesh order cost more than half (storing
-in slot order takes the H100 from 261 to 112 µs). In ``lattice`` order, what bound the
-evaluation was the L1 traffic, not the arithmetic: with a thread's four slots adjacent, each of
-its coordinate loads and position stores spans 12 cache lines a warp instruction; with the
-slots a warp apart (the layout above) it spans one to three, and the evaluation went from
-86.1 to 46.3 µs on an H200, where the update takes 30.2 µs; the per-frame cell polynomials
-add 6.8 µs (``.ci/probe-kernels.py``). Tried and dropped: eight vertices a thread (slower in
-both layouts), one thread a coefficient for the cell polynomials (no gain).
+Measured at 3 M vertices (the phantom), in the committed kernel table (H100, one run): ``lattice``
+order 57.3 µs, 1.53× the ``southwell`` update of the same run; ``cells`` 262 µs (7.0×);
+``mesh`` 871 µs. Grouping by cell pays 3.3×; of what ``cells`` order has left, the scattered
+stores back into mesh order cost more than half (storing in slot order took an H100 from 261 to
+112 µs). In ``lattice`` order what bound the evaluation was the L1 traffic, not the arithmetic:
+with a thread's four slots adjacent, each of its coordinate loads and position stores spans 12
+cache lines a warp instruction; with the slots a warp apart (the layout above) one to three, and
+the evaluation went from 86.1 to 46.3 µs on an H200, beside an update of 30.2 µs there; the
+per-frame cell polynomials add 6.8 µs (``.ci/probe-kernels.py`` times the two apart). Tried and
+dropped: eight vertices a thread (slower in both layouts), one thread a coefficient for the cell
+polynomials (no gain).
 """
 from __future__ import annotations
 
