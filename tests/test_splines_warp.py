@@ -15,6 +15,14 @@ DEVICES = (["cpu"] if wp.is_cpu_available() else []) + (["cuda:0"] if wp.is_cuda
 F32 = 2e-6  # float32, relative to the lung's size
 
 
+def prepared(phantom, name: str):
+    """A mesh and the ``nurbs`` method prepared on it (its lattices, with the host basis)."""
+    mesh = phantom(name)
+    m = registry.create("nurbs")
+    m.prepare(mesh, scenarios.get("upright"))
+    return mesh, m
+
+
 @pytest.mark.parametrize("n", [4, 5, 8, 12])
 def test_span_polynomials_are_the_clamped_cubic_basis(n):
     direction = Direction(n, 3)
@@ -88,17 +96,13 @@ def test_warp_needs_the_volume_lattice():
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_frame_timing_runs(phantom, device):
-    mesh = phantom("phantom:255")
-    m = registry.create("nurbs")
-    m.prepare(mesh, scenarios.get("upright"))
+    mesh, m = prepared(phantom, "phantom:255")
     assert DeviceLattice(mesh.vertices, m.patches, device).seconds_per_frame(frames=3, repeats=2) > 0
 
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_lattice_order_slots_draw_the_same_triangles(phantom, device):
-    mesh = phantom("anatomical-pair:1000")
-    m = registry.create("nurbs")
-    m.prepare(mesh, scenarios.get("upright"))
+    mesh, m = prepared(phantom, "anatomical-pair:1000")
     lattice = DeviceLattice(mesh.vertices, m.patches, device, "lattice")
     D = np.random.default_rng(8).normal(scale=5.0, size=(len(m.patches), lattice.n_control, 3))
     in_mesh_order = lattice.positions(D)
@@ -112,9 +116,7 @@ def test_lattice_order_slots_draw_the_same_triangles(phantom, device):
 def test_lattice_order_evaluates_the_rest_lattice_to_the_rest_mesh(phantom, device):
     # lattice order reads no rest positions: it evaluates the whole moved lattice, whose rest
     # form (control points at the Greville abscissae) maps every vertex to itself
-    mesh = phantom("anatomical-pair:1000")
-    m = registry.create("nurbs")
-    m.prepare(mesh, scenarios.get("upright"))
+    mesh, m = prepared(phantom, "anatomical-pair:1000")
     lattice = DeviceLattice(mesh.vertices, m.patches, device, "lattice")
     got = lattice.positions(np.zeros((len(m.patches), lattice.n_control, 3)))
     assert np.abs(got - mesh.vertices).max() < F32 * np.ptp(mesh.vertices, axis=0).max()
@@ -123,9 +125,7 @@ def test_lattice_order_evaluates_the_rest_lattice_to_the_rest_mesh(phantom, devi
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("order", ORDERS)
 def test_positions_are_not_overwritten_by_the_next_evaluation(phantom, device, order):
-    mesh = phantom("phantom:255")
-    m = registry.create("nurbs")
-    m.prepare(mesh, scenarios.get("upright"))
+    mesh, m = prepared(phantom, "phantom:255")
     lattice = DeviceLattice(mesh.vertices, m.patches, device, order)
     D = np.random.default_rng(4).normal(scale=5.0, size=(len(m.patches), lattice.n_control, 3))
     first = lattice.positions(D)
