@@ -242,13 +242,23 @@ def _rivals_report(folder: Path) -> list[str]:
     if len(x):
         ok = x[x.status.isin(["ok", "degraded"])]
         bad = x[~x.status.isin(["ok", "degraded"])]
-        sub = int(x.substeps_per_frame.dropna().iloc[0]) if x.substeps_per_frame.notna().any() else "its default"
-        text = f"- **xpbd** at a fixed step ({sub} substeps a frame, default iterations): "
-        text += (f"runs to stiffness ×{ok.stiffness_scale.max():g}" if len(ok) else "does not run at any scale")
+        steps = ok.set_index("stiffness_scale").substeps_per_frame
+        text = "- **xpbd** (default iterations; a frame that blows up is redone with twice the substeps, up to " \
+               "its `max_substeps`): "
+        if len(ok):
+            lo, hi = steps.index.min(), steps.index.max()
+            text += f"{int(steps[lo])} substeps a frame at ×{lo:g}"
+            if hi > lo:
+                text += f", {int(steps[hi])} at ×{hi:g}"
+                if steps[hi] > steps[lo]:
+                    growth = np.log(steps[hi] / steps[lo]) / np.log(hi / lo)
+                    text += (f" (∝ k^{growth:.2f}): a fixed iteration count does not keep it stable as the tissue "
+                             "stiffens — its time step has to shrink, the stiffness problem of the explicit "
+                             "mass-spring in another form")
+        else:
+            text += "does not run at any scale"
         if len(bad):
-            text += (f" and is `{bad.status.iloc[0]}` from ×{bad.stiffness_scale.min():g} on: a fixed iteration count "
-                     "does not keep it stable as the tissue stiffens — its time step has to shrink, which is the "
-                     "stiffness problem of the explicit mass-spring in another form")
+            text += f"; `{bad.status.iloc[0]}` from ×{bad.stiffness_scale.min():g} on ({bad.reason.iloc[0]})"
         lines.append(text + ".")
     a = r[r.method == "arap"]
     if len(a):

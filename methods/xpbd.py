@@ -22,7 +22,11 @@ each substep, ``γ = 2·damping·ω_b`` with ``ω_b`` the linear body's breathin
 The method is *stateful*.
 
 **Parameters.** ``solver`` xpbd | vbd; ``iterations`` constraint (XPBD) or descent (VBD)
-iterations per substep; ``substeps`` per frame of ``frame_s``; ``relaxation`` XPBD's Jacobi step
+iterations per substep; ``substeps`` per frame of ``frame_s`` (the count a run starts with);
+``max_substeps``: a frame in which the body blows up is redone from its start with twice the
+substeps, which the frames after it keep, up to this count (``= substeps``: a fixed step; the
+rows' ``substeps_per_frame`` is the count a run ended with, ``substeps_discarded`` what the
+redone attempts cost); ``relaxation`` XPBD's Jacobi step
 scale (0.9, Newton's default, diverges on these meshes: 10 iterations at dt = 1 ms swing a
 1000-vertex lung by ±3 L under 1 cmH₂O; 0.3 is stable); ``device`` cpu | cuda (Warp; positions
 are float32 there, so the volume is controlled to about 1e-6 relative at best). Each substep the
@@ -47,7 +51,9 @@ anatomical lungs: on ``anatomical:1000`` a 2 s sine breath blows up at frame 8 (
 machine, Warp cpu). They do not hold ``phantom:4000``: a 4-step ramp blows up at frame 1 after 16
 substeps, on Warp's cpu device (this machine) and on an H100 alike; 200 and 400 hold it (Warp cpu).
 So the stable substep count grows as the mesh is refined (here 2× for 4× the vertices, about as
-1/edge length), as an explicit step's does.
+1/edge length), as an explicit step's does, and as the tissue stiffens: hence ``max_substeps``,
+which finds it (a blow-up shows within 16 substeps, so a redone frame costs little), where a
+fixed count would stop the run.
 """
 from __future__ import annotations
 
@@ -71,6 +77,14 @@ UNIT_PRESSURE = 1e-4  # MPa, the linear probe of prepare
 CMH2O = 98.0665e-6  # MPa
 
 
+class BlowUp(Unstable):
+    """The soft body diverged within a frame, after ``substeps`` of its substeps."""
+
+    def __init__(self, message: str, substeps: int):
+        super().__init__(message)
+        self.substeps = substeps
+
+
 @register
 class Xpbd(Method):
     name = "xpbd"
@@ -80,6 +94,7 @@ class Xpbd(Method):
         "solver": list(SOLVERS),
         "iterations": [10, 2, 5, 20, 40],
         "substeps": [100, 10, 20, 50],
+        "max_substeps": [1600, 100, 3200],
         "relaxation": [0.3],
         "stiffness": [1.0, 10.0, 100.0, 1000.0],
         "young_kpa": [3.0],
@@ -99,6 +114,9 @@ class Xpbd(Method):
             raise UserError(f"xpbd: poisson must be in [0, 0.5); got {p['poisson']}")
         if p["iterations"] < 1 or p["substeps"] < 1:
             raise UserError(f"xpbd: iterations and substeps must be >= 1; got {p['iterations']}, {p['substeps']}")
+        if p["max_substeps"] < p["substeps"]:
+            raise UserError(f"xpbd: max_substeps must be >= substeps = {p['substeps']}; got {p['max_substeps']} "
+                            "(set max_substeps = substeps for a fixed step)")
         if p["damping"] < 0:
             raise UserError(f"xpbd: damping must be >= 0; got {p['damping']}")
 
@@ -155,9 +173,7 @@ class Xpbd(Method):
         self.gamma = 2.0 * p["damping"] * self.breathing_omega
         self.body = SoftBody(tet.nodes, tet.tets, young, p["poisson"], LUNG_DENSITY, fixed, p["solver"],
                              p["iterations"], p["relaxation"], self._device())
-        self.dt = p["frame_s"] / p["substeps"]
-        self._decay = math.exp(-self.gamma * self.dt)
-        self._gain = 1.0 / (1.0 + (self.breathing_omega * self.dt) ** 2)  # as mass_spring: quasi-static steps
+        self._use_substeps(p["substeps"])
         self.rest_volume = mesh.volume
         self.lung_rest = rest_volumes
         self.shares = tuple(getattr(scenario, "lung_shares", ()))
@@ -167,19 +183,50 @@ class Xpbd(Method):
         self._out = mesh.vertices.copy()
         self.frames_done = 0
         self.substeps_done = 0
+        self.substeps_discarded = 0  # substeps of attempts that blew up and were redone
         self.peak_pressure = 0.0
+
+    def _use_substeps(self, steps: int) -> None:
+        self.steps = steps
+        self.dt = self.params["frame_s"] / steps
+        self._decay = math.exp(-self.gamma * self.dt)
+        self._gain = 1.0 / (1.0 + (self.breathing_omega * self.dt) ** 2)  # as mass_spring: quasi-static steps
 
     # ---- frames -----------------------------------------------------------------------------------
     def frame(self, target_volume):
         if not self._started and target_volume == self.rest_volume:
             return self.mesh.vertices  # nothing has moved yet: the rest mesh, exactly
         self._started = True
-        p = self.params
-        n = self.mesh.n_vertices
         targets = lung_targets(target_volume, self.lung_rest, self.shares, total_rest=self.rest_volume)
+        saved = self.body.snapshot(), self._p_integral.copy(), self.peak_pressure
+        while True:
+            try:
+                self._advance(targets)
+                break
+            except BlowUp as exc:
+                if 2 * self.steps > self.params["max_substeps"]:
+                    raise Unstable(f"{exc}; raise max_substeps (now {self.params['max_substeps']}; a finer mesh or "
+                                   "a stiffer lung needs more substeps)") from None
+                # redo the frame from its start with twice the substeps (kept for the frames after it)
+                self.body.restore(saved[0])
+                self._p_integral, self.peak_pressure = saved[1].copy(), saved[2]
+                self.substeps_discarded += exc.substeps
+                self._use_substeps(2 * self.steps)
+        self.frames_done += 1
+        self._previous = targets
+        x = self.body.positions[:self.mesh.n_vertices]
+        if not np.all(np.isfinite(x)):
+            raise Unstable(f"xpbd: non-finite positions after {self.substeps_done} substeps")
+        self._out[...] = x
+        return self._out
+
+    def _advance(self, targets) -> None:
+        """One frame's substeps towards the lungs' ``targets``; :class:`BlowUp` where the body
+        diverges (checked every 16 substeps and at the end)."""
+        n = self.mesh.n_vertices
         start = self._previous
         C = self.compliance
-        body, dt, steps = self.body, self.dt, p["substeps"]
+        body, dt, steps = self.body, self.dt, self.steps
         force = np.zeros((len(body.rest), 3))
         excursion = np.abs(targets - self.lung_rest).max() + 100 * ML
         for k in range(steps):
@@ -197,22 +244,16 @@ class Xpbd(Method):
             body.step(dt, force)
             if k % 16 == 15 or k == steps - 1:
                 if not np.all(np.isfinite(x)) or np.abs(volumes - self.lung_rest).max() > 20 * excursion:
-                    raise Unstable(f"xpbd: the soft body blew up after {self.substeps_done + k + 1} substeps "
-                                   f"(dt={dt:.3g} s, {p['iterations']} iterations); raise substeps (a finer mesh "
-                                   "or a stiffer lung needs more)")
+                    raise BlowUp(f"xpbd: the soft body blew up after {self.substeps_done + k + 1} substeps "
+                                 f"(dt={dt:.3g} s, {self.steps} substeps a frame, {self.params['iterations']} "
+                                 "iterations)", k + 1)
         self.substeps_done += steps
-        self.frames_done += 1
-        self._previous = targets
-        x = body.positions[:n]
-        if not np.all(np.isfinite(x)):
-            raise Unstable(f"xpbd: non-finite positions after {self.substeps_done} substeps")
-        self._out[...] = x
-        return self._out
 
     def stats(self):
         p = self.params
-        return {"n_tets": self.n_tets, "dt_s": self.dt, "substeps_per_frame": p["substeps"],
-                "constraint_sweeps_per_frame": p["substeps"] * p["iterations"],
+        return {"n_tets": self.n_tets, "dt_s": self.dt, "substeps_per_frame": self.steps,
+                "constraint_sweeps_per_frame": self.steps * p["iterations"],
+                "substeps_discarded": self.substeps_discarded,
                 "breathing_mode_hz": self.breathing_omega / (2 * math.pi),
                 "linear_compliance_ml_per_cmh2o": float(self.compliance.sum()) * CMH2O / ML,
                 "peak_pressure_cmh2o": self.peak_pressure / CMH2O, "substeps_done": self.substeps_done}

@@ -119,6 +119,15 @@ class SoftBody:
     def velocities(self) -> np.ndarray:
         return self.states[0].particle_qd.numpy()
 
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the positions and velocities, for :meth:`restore`."""
+        return self.positions.copy(), self.velocities.copy()
+
+    def restore(self, saved: tuple[np.ndarray, np.ndarray]) -> None:
+        """Back to a :meth:`snapshot` (the solvers keep no other state between steps)."""
+        self.states[0].particle_q.assign(saved[0])
+        self.states[0].particle_qd.assign(saved[1])
+
     def damp(self, factor: float) -> None:
         """Scale every velocity by ``factor`` (viscous damping over a step, ``exp(−γ·dt)``:
         stable at any dt, unlike an explicit ``−γ·m·v`` force)."""
