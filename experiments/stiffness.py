@@ -244,7 +244,7 @@ def _rivals_report(folder: Path) -> list[str]:
         bad = x[~x.status.isin(["ok", "degraded"])]
         steps = ok.set_index("stiffness_scale").substeps_per_frame
         text = "- **xpbd** (default iterations; a frame that blows up is redone with twice the substeps, up to " \
-               "its `max_substeps`): "
+               "four times a run): "
         if len(ok):
             lo, hi = steps.index.min(), steps.index.max()
             text += f"{int(steps[lo])} substeps a frame at ×{lo:g}"

@@ -22,11 +22,11 @@ each substep, ``γ = 2·damping·ω_b`` with ``ω_b`` the linear body's breathin
 The method is *stateful*.
 
 **Parameters.** ``solver`` xpbd | vbd; ``iterations`` constraint (XPBD) or descent (VBD)
-iterations per substep; ``substeps`` per frame of ``frame_s`` (the count a run starts with);
-``max_substeps``: a frame in which the body blows up is redone from its start with twice the
-substeps, which the frames after it keep, up to this count (``= substeps``: a fixed step; the
-rows' ``substeps_per_frame`` is the count a run ended with, ``substeps_discarded`` what the
-redone attempts cost); ``relaxation`` XPBD's Jacobi step
+iterations per substep; ``substeps`` per frame of ``frame_s``, the count a run starts with: a
+frame in which the body blows up is redone from its start with twice the substeps, which the
+frames after it keep, up to ``DOUBLINGS`` (4) times, so to 16× ``substeps`` (the rows'
+``substeps_per_frame`` is the count a run ended with, ``substeps_discarded`` what the redone
+attempts cost); ``relaxation`` XPBD's Jacobi step
 scale (0.9, Newton's default, diverges on these meshes: 10 iterations at dt = 1 ms swing a
 1000-vertex lung by ±3 L under 1 cmH₂O; 0.3 is stable); ``device`` cpu | cuda (Warp; positions
 are float32 there, so the volume is controlled to about 1e-6 relative at best). Each substep the
@@ -51,7 +51,7 @@ anatomical lungs: on ``anatomical:1000`` a 2 s sine breath blows up at frame 8 (
 machine, Warp cpu). They do not hold ``phantom:4000``: a 4-step ramp blows up at frame 1 after 16
 substeps, on Warp's cpu device (this machine) and on an H100 alike; 200 and 400 hold it (Warp cpu).
 So the stable substep count grows as the mesh is refined (here 2× for 4× the vertices, about as
-1/edge length), as an explicit step's does, and as the tissue stiffens: hence ``max_substeps``,
+1/edge length), as an explicit step's does, and as the tissue stiffens: hence the doubling,
 which finds it (a blow-up shows within 16 substeps, so a redone frame costs little), where a
 fixed count would stop the run.
 """
@@ -75,6 +75,7 @@ S_REF = 0.2  # Table 3's strain at r = 0.5: the compliance at which E = young_kp
 TAU_I = 0.05  # s, the controller's integral time (as mass_spring)
 UNIT_PRESSURE = 1e-4  # MPa, the linear probe of prepare
 CMH2O = 98.0665e-6  # MPa
+DOUBLINGS = 4  # a frame that blows up is redone with twice the substeps, at most this many times a run
 
 
 class BlowUp(Unstable):
@@ -94,7 +95,6 @@ class Xpbd(Method):
         "solver": list(SOLVERS),
         "iterations": [10, 2, 5, 20, 40],
         "substeps": [100, 10, 20, 50],
-        "max_substeps": [1600, 100, 3200],
         "relaxation": [0.3],
         "stiffness": [1.0, 10.0, 100.0, 1000.0],
         "young_kpa": [3.0],
@@ -114,9 +114,6 @@ class Xpbd(Method):
             raise UserError(f"xpbd: poisson must be in [0, 0.5); got {p['poisson']}")
         if p["iterations"] < 1 or p["substeps"] < 1:
             raise UserError(f"xpbd: iterations and substeps must be >= 1; got {p['iterations']}, {p['substeps']}")
-        if p["max_substeps"] < p["substeps"]:
-            raise UserError(f"xpbd: max_substeps must be >= substeps = {p['substeps']}; got {p['max_substeps']} "
-                            "(set max_substeps = substeps for a fixed step)")
         if p["damping"] < 0:
             raise UserError(f"xpbd: damping must be >= 0; got {p['damping']}")
 
@@ -204,9 +201,9 @@ class Xpbd(Method):
                 self._advance(targets)
                 break
             except BlowUp as exc:
-                if 2 * self.steps > self.params["max_substeps"]:
-                    raise Unstable(f"{exc}; raise max_substeps (now {self.params['max_substeps']}; a finer mesh or "
-                                   "a stiffer lung needs more substeps)") from None
+                if 2 * self.steps > self.params["substeps"] * 2 ** DOUBLINGS:
+                    raise Unstable(f"{exc}, after {DOUBLINGS} doublings of substeps={self.params['substeps']}; raise "
+                                   "substeps (a finer mesh or a stiffer lung needs more)") from None
                 # redo the frame from its start with twice the substeps (kept for the frames after it)
                 self.body.restore(saved[0])
                 self._p_integral, self.peak_pressure = saved[1].copy(), saved[2]

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from lungbench.contract import registry
-from lungbench.core.errors import Unstable, UserError
+from lungbench.core.errors import Unstable
 from lungbench.geometry.anatomy import hilum_vertices
 from lungbench.geometry.loading import load_mesh
 from lungbench.geometry.surface import signed_volume, volume_gradient
@@ -87,15 +87,15 @@ def test_cuda_is_skipped_with_a_reason_where_there_is_none():
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_a_frame_that_blows_up_is_redone_with_more_substeps(device):
-    # stiffness ×100 blows the 255-vertex lung up within 16 of the default 100 substeps; with a
-    # fixed step that stops the run, with room to double the frame is redone and the run goes on
+    # stiffness ×100 blows the 255-vertex lung up within 16 of 100 substeps: the frame is redone
+    # with 200, and the run goes on; where four doublings are not enough (from 1 substep) it stops
     mesh = load_mesh("phantom:255")
     targets = Schedule("ramp", steps=2).targets(mesh.volume)
-    fixed = registry.create("xpbd", stiffness=100.0, max_substeps=100, device=device)
-    fixed.prepare(mesh, scenarios.get("upright"))
-    with pytest.raises(Unstable, match="raise max_substeps"):
+    few = registry.create("xpbd", stiffness=100.0, substeps=1, device=device)
+    few.prepare(mesh, scenarios.get("upright"))
+    with pytest.raises(Unstable, match="4 doublings of substeps=1; raise substeps"):
         for t in targets:
-            fixed.frame(float(t))
+            few.frame(float(t))
     m = registry.create("xpbd", stiffness=100.0, device=device)
     m.prepare(mesh, scenarios.get("upright"))
     frames = [m.frame(float(t)).copy() for t in targets]
@@ -105,8 +105,3 @@ def test_a_frame_that_blows_up_is_redone_with_more_substeps(device):
     excursion = np.abs(targets - mesh.volume).max()
     miss = np.array([signed_volume(x.astype(float), mesh.faces) - t for x, t in zip(frames, targets)]) / excursion
     assert np.all(np.isfinite(miss)) and np.abs(miss).max() < 0.3  # the lag of a stiff lung on an abrupt ramp
-
-
-def test_max_substeps_below_substeps_is_refused():
-    with pytest.raises(UserError, match="max_substeps"):
-        registry.create("xpbd", substeps=200, max_substeps=100)
