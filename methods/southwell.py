@@ -120,9 +120,11 @@ class Southwell(Method):
 
             southwell_sequential.load()
         if self._on_device:
-            from lungbench.numerics.kernels import southwell_warp
+            from lungbench.numerics.kernels import southwell_warp, surface_warp
 
             southwell_warp.warm_up(self.params["device"])
+            if self.params["device"].startswith("cuda"):  # prepare's star check and volume cubic run there
+                surface_warp.warm_up(self.params["device"])
 
     def prepare(self, mesh, scenario):
         p = self.params

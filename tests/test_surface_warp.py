@@ -5,7 +5,7 @@ import pytest
 
 from lungbench.geometry.surface import cubic_volume_coefficients
 from lungbench.numerics import directions
-from lungbench.numerics.kernels.surface_warp import cubic_terms, faces_facing_inwards
+from lungbench.numerics.kernels.surface_warp import CHUNK, chunk_bounds, cubic_sums, cubic_terms, faces_facing_inwards
 from lungbench.numerics.kernels.warp_runtime import warp
 from lungbench.numerics.linear_motion import LinearMotion
 
@@ -20,6 +20,35 @@ def test_cubic_terms_sum_to_the_host_cubic(phantom, device):
     terms = cubic_terms(mesh.vertices, w, mesh.faces, device)
     expected = cubic_volume_coefficients(mesh.vertices, w, mesh.faces)
     np.testing.assert_allclose(terms.sum(axis=0) / 6.0, expected, rtol=1e-12, atol=1e-9 * abs(expected[0]))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("name", ["phantom:1000", "anatomical-pair:1000"])
+def test_chunk_sums_give_the_host_cubic_of_the_mesh_and_of_each_lung(phantom, device, name):
+    mesh = phantom(name)
+    w = np.random.default_rng(1).normal(size=mesh.vertices.shape)
+    face_lung = mesh.components[mesh.faces[:, 0]] if mesh.n_components > 1 else None
+    whole, lungs = cubic_sums(mesh.vertices, w, mesh.faces, face_lung, device)
+    expected = cubic_volume_coefficients(mesh.vertices, w, mesh.faces)
+    np.testing.assert_allclose(whole / 6.0, expected, rtol=1e-12, atol=1e-9 * abs(expected[0]))
+    if face_lung is None:
+        assert lungs is None
+        return
+    for c in range(mesh.n_components):
+        mine = cubic_volume_coefficients(mesh.vertices, w, mesh.faces[face_lung == c])
+        np.testing.assert_allclose(lungs[c] / 6.0, mine, rtol=1e-12, atol=1e-9 * abs(mine[0]))
+    # the faces of the lungs interleaved: the per-face terms, summed on the host, give the same
+    order = np.argsort(np.arange(len(mesh.faces)) % 7, kind="stable")
+    mixed = cubic_sums(mesh.vertices, w, mesh.faces[order], face_lung[order], device)
+    np.testing.assert_allclose(mixed[1], lungs, rtol=1e-12, atol=1e-9 * abs(lungs[:, 0]).max())
+
+
+def test_chunks_stay_inside_a_lung():
+    face_lung = np.repeat([0, 1, 2], [CHUNK + 3, 5, 2 * CHUNK])
+    bounds, lung = chunk_bounds(len(face_lung), face_lung)
+    assert bounds[0] == 0 and bounds[-1] == len(face_lung) and np.all(np.diff(bounds) <= CHUNK)
+    assert all(len(set(face_lung[a:b])) == 1 and face_lung[a] == l for a, b, l in zip(bounds[:-1], bounds[1:], lung))
+    assert chunk_bounds(4, np.array([0, 1, 0, 1])) is None  # a lung in two runs
 
 
 def _host_inward_counts(x, mesh):

@@ -74,16 +74,13 @@ class LinearMotion:
         own volume, so the rest target gives s = 0 exactly)."""
         if device is None or not device.startswith("cuda"):
             return None
-        from lungbench.numerics.kernels.surface_warp import cubic_terms
+        from lungbench.numerics.kernels.surface_warp import cubic_sums
 
-        terms = cubic_terms(self.rest, self.velocity, faces, device)
-        whole = terms.sum(axis=0) / 6.0
+        whole, lungs = cubic_sums(self.rest, self.velocity, faces, face_lung, device)
+        whole = whole / 6.0
         if rest_volume is not None:
             whole[0] = rest_volume
-        lungs = None
-        if face_lung is not None:
-            lungs = np.stack([np.bincount(face_lung, weights=terms[:, k]) for k in range(4)], axis=1) / 6.0
-        return whole, lungs
+        return whole, None if lungs is None else lungs / 6.0
 
     @classmethod
     def for_mesh(cls, mesh, velocity, volume_control: str, scenario=None, device: str | None = None) -> "LinearMotion":
