@@ -42,8 +42,8 @@ Three thread layouts (``DeviceLattice(order=...)``):
 The orders agree to float32 rounding (the basis forms differ).
 
 Measured at 3 M vertices (the phantom), in the committed kernel table (H100, one run): ``lattice``
-order 57.3 µs, 1.53× the ``southwell`` update of the same run; ``cells`` 262 µs (7.0×);
-``mesh`` 871 µs. Grouping by cell pays 3.3×; of what ``cells`` order has left, the scattered
+order 57.3 µs, 1.52× the ``southwell`` update of the same run; ``cells`` 263 µs (7.0×);
+``mesh`` 872 µs. Grouping by cell pays 3.3×; of what ``cells`` order has left, the scattered
 stores back into mesh order cost more than half (storing in slot order took an H100 from 261 to
 112 µs). In ``lattice`` order what bound the evaluation was the L1 traffic, not the arithmetic:
 with a thread's four slots adjacent, each of its coordinate loads and position stores spans 12
