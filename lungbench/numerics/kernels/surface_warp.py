@@ -23,20 +23,25 @@ from lungbench.numerics.kernels.warp_runtime import check_device, warp
 wp = warp()
 
 
-@wp.kernel
-def face_cubic_terms(rest: wp.array(dtype=wp.vec3d), velocity: wp.array(dtype=wp.vec3d), faces: wp.array(dtype=wp.vec3i),
-                     out: wp.array2d(dtype=wp.float64)):
-    f = wp.tid()
-    t = faces[f]
+@wp.func
+def face_terms(rest: wp.array(dtype=wp.vec3d), velocity: wp.array(dtype=wp.vec3d), t: wp.vec3i):
+    """Face ``t``'s four cubic terms (see the module docstring)."""
     a, b, c = rest[t[0]], rest[t[1]], rest[t[2]]
     da, db, dc = velocity[t[0]], velocity[t[1]], velocity[t[2]]
     bc = wp.cross(b, c)
     dbdc = wp.cross(db, dc)
     mixed = wp.cross(db, c) + wp.cross(b, dc)
-    out[f, 0] = wp.dot(a, bc)
-    out[f, 1] = wp.dot(da, bc) + wp.dot(a, mixed)
-    out[f, 2] = wp.dot(da, mixed) + wp.dot(a, dbdc)
-    out[f, 3] = wp.dot(da, dbdc)
+    return wp.vec4d(wp.dot(a, bc), wp.dot(da, bc) + wp.dot(a, mixed), wp.dot(da, mixed) + wp.dot(a, dbdc),
+                    wp.dot(da, dbdc))
+
+
+@wp.kernel
+def face_cubic_terms(rest: wp.array(dtype=wp.vec3d), velocity: wp.array(dtype=wp.vec3d), faces: wp.array(dtype=wp.vec3i),
+                     out: wp.array2d(dtype=wp.float64)):
+    f = wp.tid()
+    terms = face_terms(rest, velocity, faces[f])
+    for k in range(4):
+        out[f, k] = terms[k]
 
 
 CHUNK = 64  # faces a thread sums in cubic_sums
@@ -45,27 +50,13 @@ CHUNK = 64  # faces a thread sums in cubic_sums
 @wp.kernel
 def chunk_cubic_sums(rest: wp.array(dtype=wp.vec3d), velocity: wp.array(dtype=wp.vec3d), faces: wp.array(dtype=wp.vec3i),
                      bounds: wp.array(dtype=wp.int32), out: wp.array2d(dtype=wp.float64)):
-    """``out[k] = Σ_{f in [bounds[k], bounds[k+1])}`` of :func:`face_cubic_terms`' terms, in face order."""
+    """``out[k] = Σ_{f in [bounds[k], bounds[k+1])}`` of :func:`face_terms`, in face order."""
     k = wp.tid()
-    c0 = wp.float64(0.0)
-    c1 = wp.float64(0.0)
-    c2 = wp.float64(0.0)
-    c3 = wp.float64(0.0)
+    total = wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
     for f in range(bounds[k], bounds[k + 1]):
-        t = faces[f]
-        a, b, c = rest[t[0]], rest[t[1]], rest[t[2]]
-        da, db, dc = velocity[t[0]], velocity[t[1]], velocity[t[2]]
-        bc = wp.cross(b, c)
-        dbdc = wp.cross(db, dc)
-        mixed = wp.cross(db, c) + wp.cross(b, dc)
-        c0 += wp.dot(a, bc)
-        c1 += wp.dot(da, bc) + wp.dot(a, mixed)
-        c2 += wp.dot(da, mixed) + wp.dot(a, dbdc)
-        c3 += wp.dot(da, dbdc)
-    out[k, 0] = c0
-    out[k, 1] = c1
-    out[k, 2] = c2
-    out[k, 3] = c3
+        total += face_terms(rest, velocity, faces[f])
+    for j in range(4):
+        out[k, j] = total[j]
 
 
 @wp.kernel
