@@ -151,9 +151,8 @@ class Nurbs(Method):
     def compile(self):
         if self.params["backend"] == "warp" and not device_skip(self.params)[0]:
             from lungbench.numerics.kernels import splines_warp, surface_warp
-            from lungbench.numerics.kernels.warp_runtime import warp
 
-            warp().load_module(splines_warp.__name__, device=self.params["device"])  # first launched in a frame
+            splines_warp.warm_up(self.params["device"])  # the lattice kernels, first launched in a frame
             if self.params["device"].startswith("cuda"):  # prepare's volume cubic runs there
                 surface_warp.warm_up(self.params["device"])
 

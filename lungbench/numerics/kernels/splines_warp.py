@@ -408,6 +408,11 @@ def local_coordinates(params: np.ndarray, cells: np.ndarray, intervals: int) -> 
 ORDERS = ("lattice", "cells", "mesh")
 
 
+def warm_up(device: str) -> None:
+    """Load (compile on first use) this module's kernels on ``device``, outside every timer."""
+    wp.load_module(device=check_device(device))
+
+
 class DeviceLattice:
     """The ``nurbs`` volume lattices of a mesh on a Warp device (one lattice a lung); ``order`` is
     the thread layout (module docstring; ``lattice`` and ``cells`` need degree 3, other degrees
