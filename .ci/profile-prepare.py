@@ -10,16 +10,18 @@ import time
 
 from lungbench.contract import registry
 from lungbench.core.config import parse_value
-from lungbench.core.errors import SkipRun, UserError
+from lungbench.core.errors import NumericalFailure, SkipRun, UserError
 from lungbench.geometry.loading import load_mesh
 from lungbench.physiology import scenarios
 
 USAGE = "usage: python .ci/profile-prepare.py [n_vertices] [method] [key=value ...]"
-try:
-    n = int(sys.argv[1]) if len(sys.argv) > 1 else 3000000
-    name = sys.argv[2] if len(sys.argv) > 2 else "southwell"
+
+
+def main(argv) -> pstats.Stats:
+    n = int(argv[0]) if argv else 3000000
+    name = argv[1] if len(argv) > 1 else "southwell"
     params = {}
-    for arg in sys.argv[3:]:
+    for arg in argv[2:]:
         key, sep, value = arg.partition("=")
         if not sep:
             raise UserError(f"{arg!r} is not key=value")
@@ -30,17 +32,24 @@ try:
     print(f"mesh {n}: {time.perf_counter() - t0:.2f} s (not timed below)")
     scenario = scenarios.get("upright")
     method = registry.create(name, **params)
+    skip, reason = method.skip(mesh, scenario)
+    if skip:
+        raise SkipRun(reason)
     method.compile()
-except (UserError, SkipRun, ValueError) as exc:
+    for k in range(3):
+        profile = cProfile.Profile()
+        t0 = time.perf_counter()
+        profile.enable()
+        method.prepare(mesh, scenario)
+        profile.disable()
+        print(f"{method.short_label} prepare {k + 1}: {time.perf_counter() - t0:.3f} s")
+    return pstats.Stats(profile, stream=io.StringIO())
+
+
+try:
+    stats = main(sys.argv[1:])
+except (UserError, SkipRun, NumericalFailure, ValueError) as exc:
     print(f"profile-prepare: {exc} ({USAGE})", file=sys.stderr)
     sys.exit(2)
-for k in range(3):
-    profile = cProfile.Profile()
-    t0 = time.perf_counter()
-    profile.enable()
-    method.prepare(mesh, scenario)
-    profile.disable()
-    print(f"{method.short_label} prepare {k + 1}: {time.perf_counter() - t0:.3f} s")
-text = io.StringIO()
-pstats.Stats(profile, stream=text).sort_stats("tottime").print_stats(25)
-print(text.getvalue())
+stats.sort_stats("tottime").print_stats(25)
+print(stats.stream.getvalue())
