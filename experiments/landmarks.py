@@ -24,6 +24,7 @@ from lungbench.harness.report.study_text import Tables, render
 from lungbench.harness.run.landmarks import (DEEP_COLUMNS, DEFAULT_SETS, GIVEN_EI_METHODS, baseline_rows, deep_row,
                                              deep_schedule, default_methods, given_ei_rows, method_rows, pooled_means,
                                              schedule_for, surface_record, tidy, vector_rows)
+from lungbench.harness.run.step_pool import run_steps
 from lungbench.harness.run.steps import cached_step
 
 ORDER = 70  # place in `make bench` (lower runs first)
@@ -49,6 +50,9 @@ DEFAULTS = {
     # the cases whose lungs the target-surface methods are also given their measured end-inhale
     # surface on (GIVEN_EI_METHODS: the second table, "given the EI surface")
     "given_ei_cases": ["case1", "case2", "case3", "case4", "case5"],
+    # worker processes for the steps (0: one per core; 1: one after another, in this process):
+    # the values are the same either way (`lungbench.harness.run.step_pool`)
+    "workers": 0,
 }
 BASELINE_ORDER = ("zero_motion", "uniform_scaling", "affine_fit")
 
@@ -88,7 +92,7 @@ def _given_ei(cfg, folder: Path) -> bool:
 def steps(cfg: dict) -> int:
     folders = _case_folders(cfg)
     return (2 * sum(len(_runs(cfg, f)) + len(GIVEN_EI_METHODS) * _given_ei(cfg, f) for f in folders)
-            + 2 * len(_methods(cfg)) * len(_deep_folders(cfg)))
+            + 2 * len(_methods(cfg)) * len(_deep_folders(cfg)))  # the ticks of `_jobs` (two lungs a case)
 
 
 def _content_hash(lung) -> str:
@@ -99,6 +103,55 @@ def _content_hash(lung) -> str:
     return h.hexdigest()[:20]
 
 
+def _job_ticks(kind: str) -> int:
+    """How far a job moves the bar (`steps` is their sum)."""
+    return len(GIVEN_EI_METHODS) if kind == "given" else 1
+
+
+def _jobs(cfg: dict) -> list[tuple]:
+    """Every cached step of the study as ``(kind, case folder, lung index, method, params, options)``
+    in the tables' order: per case and lung its methods (``tre``) and the methods given its EI
+    surface (``given``), then every method's deep breath on the ``deep_cases`` lungs (``deep``)."""
+    options = {"schedule": dict(cfg["schedule"]), "sets": list(cfg["sets"]), "deep_fps": cfg["deep_fps"]}
+    jobs = []
+    for folder in _case_folders(cfg):
+        for i, lung in enumerate(read_case(folder).lungs):
+            jobs += [("tre", str(folder), i, m, p, options) for m, p in _runs(cfg, folder)]
+            if _given_ei(cfg, folder) and lung.ei_mesh_path is not None:
+                jobs.append(("given", str(folder), i, "", {}, options))
+    for folder in _deep_folders(cfg):
+        jobs += [("deep", str(folder), i, m, p, options) for i, _ in enumerate(read_case(folder).lungs)
+                 for m, p in _methods(cfg)]
+    return jobs
+
+
+def _job(kind: str, folder: str, index: int, method: str, params: dict, options: dict):
+    """One cached step (`_jobs`): the rows of a method on a lung, of the given-EI methods on it, or
+    the row of a method's deep breath. Module-level, so a worker process can run it."""
+    case = read_case(Path(folder))
+    lung = case.lungs[index]
+    mesh = lung.load_mesh()
+    sets = options["sets"]
+    if kind == "deep":
+        schedule = deep_schedule(options["deep_fps"])
+        base = {"case": case.name, "lung": lung.name, "side": lung.side, "rest_volume_ml": mesh.volume / 1000.0}
+        key = {"lung": _content_hash(lung), "posture": case.posture, "side": lung.side, "method": method,
+               "params": params, "schedule": schedule}
+        return cached_step(NAME, f"deep|{case.name}|{lung.name}|{method}|{sorted(params.items())}", key,
+                           lambda: deep_row(base, lung, case.posture, method, params, schedule))
+    base = {"case": case.name, "lung": lung.name, "side": lung.side, "posture": case.posture,
+            "dV_asked_ml": lung.delta_volume_ml, "rest_volume_ml": mesh.volume / 1000.0}
+    if kind == "given":
+        key = {"lung": _content_hash(lung), "ei": hashlib.sha256(lung.ei_mesh_path.read_bytes()).hexdigest()[:20],
+               "posture": case.posture, "side": lung.side, "methods": list(GIVEN_EI_METHODS), "sets": sets}
+        return cached_step(NAME, f"given-ei|{case.name}|{lung.name}", key, lambda: given_ei_rows(base, lung, mesh, sets))
+    schedule = schedule_for(method, lung.delta_volume_ml, options["schedule"])
+    key = {"lung": _content_hash(lung), "dV_ml": lung.delta_volume_ml, "posture": case.posture,
+           "side": lung.side, "method": method, "params": params, "schedule": schedule, "sets": sets}
+    return cached_step(NAME, f"{case.name}|{lung.name}|{method}|{sorted(params.items())}", key,
+                       lambda: method_rows(base, lung, mesh, method, params, sets, schedule))
+
+
 def run(cfg: dict, out: Path, progress=None) -> None:
     folders = _case_folders(cfg)
     missing = [str(f) for f in folders if not f.is_dir()]
@@ -106,60 +159,34 @@ def run(cfg: dict, out: Path, progress=None) -> None:
         write_table(out / "tre.csv", [{"case": m, "status": "skipped", "reason": "case folder not found "
                                        "(data/dirlab is used from the repository)"} for m in missing])
         return
+    jobs = _jobs(cfg)
+    # no step times anything, so they may run side by side (the dynamic methods' are the dearest)
+    values = run_steps(_job, jobs, cfg["workers"], progress, ticks=[_job_ticks(j[0]) for j in jobs],
+                       costs=[10.0 if j[3] and _stateful(j[3]) else 1.0 for j in jobs])
+    done = {(j[0], j[1], j[2], j[3], repr(sorted(j[4].items()))): v for j, v in zip(jobs, values)}
     rows, sets, vectors, surfaces = [], list(cfg["sets"]), [], None
     for folder in folders:
         case = read_case(folder)
-        for lung in case.lungs:
+        for i, lung in enumerate(case.lungs):
             first = len(rows)
             mesh = lung.load_mesh()
             base = {"case": case.name, "lung": lung.name, "side": lung.side, "posture": case.posture,
                     "dV_asked_ml": lung.delta_volume_ml, "rest_volume_ml": mesh.volume / 1000.0}
             rows += baseline_rows(base, lung, mesh, sets)
             for method, params in _runs(cfg, folder):
-                schedule = schedule_for(method, lung.delta_volume_ml, cfg["schedule"])
-                key = {"lung": _content_hash(lung), "dV_ml": lung.delta_volume_ml, "posture": case.posture,
-                       "side": lung.side, "method": method, "params": params, "schedule": schedule, "sets": sets}
-                part = cached_step(NAME, f"{case.name}|{lung.name}|{method}|{sorted(params.items())}", key,
-                                   lambda: method_rows(base, lung, mesh, method, params, sets, schedule))
-                rows += part
-                if progress is not None:
-                    progress.update(1)
-            if _given_ei(cfg, folder) and lung.ei_mesh_path is not None:
-                key = {"lung": _content_hash(lung), "ei": hashlib.sha256(lung.ei_mesh_path.read_bytes()).hexdigest()[:20],
-                       "posture": case.posture, "side": lung.side, "methods": list(GIVEN_EI_METHODS), "sets": sets}
-                rows += cached_step(NAME, f"given-ei|{case.name}|{lung.name}", key,
-                                    lambda: given_ei_rows(base, lung, mesh, sets))
-                if progress is not None:
-                    progress.update(len(GIVEN_EI_METHODS))
+                rows += done["tre", str(folder), i, method, repr(sorted(params.items()))]
+            rows += done.get(("given", str(folder), i, "", "[]"), [])
             if folder.name == cfg["viewer_case"]:
                 vectors += vector_rows([r for r in rows[first:] if not r.get("given")], lung)
         if folder.name == cfg["viewer_case"]:
             surfaces = surface_record(case)
     write_table(out / "tre.csv", tidy(rows))
-    deep = _deep_rows(cfg, progress)
+    deep = [v for j, v in zip(jobs, values) if j[0] == "deep"]
     if deep:
         write_table(out / "deep.csv", [{c: r.get(c) for c in DEEP_COLUMNS} for r in deep])
     if surfaces is not None:
         write_table(out / "vectors.csv", vectors)
         atomic_write_text(out / "surfaces.json", json.dumps(surfaces, separators=(",", ":")) + "\n")
-
-
-def _deep_rows(cfg, progress=None) -> list[dict]:
-    """Every method's deep breath on each lung of ``deep_cases`` (one cached step a run)."""
-    rows, schedule = [], deep_schedule(cfg["deep_fps"])
-    for folder in _deep_folders(cfg):
-        case = read_case(folder)
-        for lung in case.lungs:
-            base = {"case": case.name, "lung": lung.name, "side": lung.side,
-                    "rest_volume_ml": lung.load_mesh().volume / 1000.0}
-            for method, params in _methods(cfg):
-                key = {"lung": _content_hash(lung), "posture": case.posture, "side": lung.side, "method": method,
-                       "params": params, "schedule": schedule}
-                rows.append(cached_step(NAME, f"deep|{case.name}|{lung.name}|{method}|{sorted(params.items())}", key,
-                                        lambda: deep_row(base, lung, case.posture, method, params, schedule)))
-                if progress is not None:
-                    progress.update(2)
-    return rows
 
 
 def _row_order(means) -> list[tuple[str, str]]:

@@ -48,6 +48,21 @@ def test_landmarks_study_smoke_rows_and_report(tmp_path):
     assert len(vectors) == 300 * 4 and "report.html` shows DIR-Lab 1 (300 landmarks)" in text
 
 
+@pytest.mark.slow  # the study twice on case 1 (two cheap methods, their deep breaths), once on 2 processes
+def test_landmarks_study_on_two_workers_writes_the_same_files(tmp_path):
+    study = experiment("landmarks")
+    cfg = load_config("landmarks", smoke=True)
+    cfg.update(methods=[{"method": "southwell", "params": {"solver": "cg"}}, {"method": "nurbs"}],
+               deep_cases=["case1"])
+    written = []
+    for workers in (1, 2):
+        out = tmp_path / f"workers{workers}"
+        study.run({**cfg, "workers": workers}, out)
+        written.append({name: (out / name).read_bytes() for name in ("tre.csv", "deep.csv", "vectors.csv")})
+    assert written[0] == written[1]
+    assert written[0]["deep.csv"].count(b"DIR-Lab 1") == 4  # both methods' deep breath on both lungs
+
+
 def test_missing_cases_write_a_row_that_says_why(tmp_path):
     study = experiment("landmarks")
     cfg = load_config("landmarks", smoke=True)
