@@ -44,6 +44,11 @@ DEFAULTS = {
 #: have passed a check in a separate process: a kernel fault poisons the process's CUDA context,
 #: and would take every later row with it)
 KERNELS = ("cupy", "fused")
+#: the V-cycle with one iteration replayed as a CUDA graph (`lungbench.numerics.kernels.pcg_graph_cupy`),
+#: after the fused rows and only once its own check has passed in a separate process: ``kernels``
+#: ``graph`` (float64) or ``graph-mixed`` (float32 matrices in the V-cycle), ``per_graph``
+#: iterations a replay, each followed by one read of the device's stopping flag
+GRAPH_FORMS = (("graph", "float64", 1), ("graph", "float64", 5), ("graph-mixed", "mixed", 1))
 
 
 def steps(cfg: dict, gpu: bool = False) -> int:
@@ -177,6 +182,55 @@ def _fused_rows(cfg: dict, systems: dict) -> list[dict]:
     return rows
 
 
+def _graph_rows(cfg: dict, systems: dict, copy_bps: float) -> tuple[list[dict], dict]:
+    """The V-cycle PCG replayed as a CUDA graph (`GRAPH_FORMS`), every size and ρ, with each
+    iteration's bytes (`GraphedPcg.bytes_per_iteration`) against ``copy_bps``, a device copy's
+    bandwidth measured in the same run; and the float64 iteration's bytes by (size, ρ), for the
+    eager V-cycle's rows."""
+    from lungbench.numerics import amg_shot
+    from lungbench.numerics.kernels import csr_cupy, pcg_graph_cupy
+
+    reason = _fused_check_failed() or csr_cupy.check_in_child(module=pcg_graph_cupy.__name__, what="the graphed PCG")
+    rows, float64_bytes = [], {}
+    for (n, rho_kind), system in systems.items():
+        rho, E, K, t, hierarchy, setup = system
+        for kernels, precision, per_graph in GRAPH_FORMS:
+            row = dict(cycle="V", kernels=kernels, per_graph=per_graph, setup_s=setup, levels=hierarchy.n_levels)
+            if reason:
+                rows.append(_row(n, rho_kind, rho, cfg["device"], "amg", status="skipped", reason=reason, **row))
+                continue
+            try:
+                solver = pcg_graph_cupy.GraphedPcg(hierarchy.with_fused(True), precision=precision, per_graph=per_graph)
+                amg_shot.pcg_shot_graphed(solver, t, E, tol=cfg["tol"])  # records the graph
+                r = amg_shot.pcg_shot_graphed(solver, t, E, tol=cfg["tol"])
+            except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
+                rows.append(_row(n, rho_kind, rho, cfg["device"], "amg", status="failed",
+                                 reason=f"{type(exc).__name__}: {exc}", **row))
+                continue
+            bytes_ = solver.bytes_per_iteration()
+            rows.append(_row(n, rho_kind, rho, cfg["device"], "amg", status="ok", iterations=r.iterations,
+                             seconds=r.seconds, residual=r.residual, bytes_per_iteration=bytes_, copy_GBps=copy_bps / 1e9,
+                             bandwidth_fraction=bytes_ * r.iterations / r.seconds / copy_bps, **row))
+            if precision == "float64":
+                float64_bytes[n, rho_kind] = bytes_
+            del solver
+    return rows, float64_bytes
+
+
+def _with_bandwidth(rows: list[dict], float64_bytes: dict, copy_bps: float) -> list[dict]:
+    """The eager V-cycle rows with the float64 iteration's bytes and their share of the copy
+    bandwidth (the same yardstick as the graph's rows)."""
+    out = []
+    for r in rows:
+        key = (r["n_vertices"], r["rho_mode"])
+        if r.get("cycle") == "V" and r.get("status") == "ok" and key in float64_bytes and "bytes_per_iteration" not in r:
+            b = float64_bytes[key]
+            r = {**r, "bytes_per_iteration": b, "copy_GBps": copy_bps / 1e9,
+                 "bandwidth_fraction": b * r["iterations"] / r["seconds"] / copy_bps}
+        out.append(r)
+    return out
+
+
 @functools.lru_cache(maxsize=1)
 def _fused_check_failed() -> str | None:
     """Why the fused kernels are not run (their check in a separate process failed), or None:
@@ -227,6 +281,12 @@ def run(cfg: dict, out: Path, progress=None, gpu: bool = False) -> None:
         if gpu:  # the fused kernels last: a fault of theirs can take no other row of the study with it
             rows += _fused_rows(cfg, systems)
             write_table(out / name, rows)
+            from lungbench.numerics.kernels.pcg_graph_cupy import copy_bandwidth
+
+            copy_bps = copy_bandwidth()
+            graph_rows, float64_bytes = _graph_rows(cfg, systems, copy_bps)
+            rows = _with_bandwidth(rows, float64_bytes, copy_bps) + graph_rows
+            write_table(out / name, rows)
     finally:
         systems.clear()
         _mesh_and_strain.cache_clear()  # the largest mesh is not kept for the studies after this one
@@ -241,6 +301,13 @@ def _amg_form(df: pd.DataFrame) -> tuple[pd.Series, pd.Series]:
     return column("cycle", "V"), column("kernels", "cupy")
 
 
+def _per_graph(df: pd.DataFrame) -> pd.Series:
+    """Iterations a graph replay (1 for the rows of the eager forms, and of tables before it)."""
+    if "per_graph" not in df.columns:
+        return pd.Series(1, index=df.index)
+    return pd.to_numeric(df.per_graph, errors="coerce").fillna(1).astype(int)
+
+
 def solver_labels(df: pd.DataFrame, device: bool = False) -> pd.Series:
     """``amg-K`` / ``amg-V`` for the AMG rows, the solver's name for the others. On a ``device``
     table the AMG rows whose steps were CuPy's operations, not the fused kernels, say so."""
@@ -248,6 +315,11 @@ def solver_labels(df: pd.DataFrame, device: bool = False) -> pd.Series:
     labels = "amg-" + cycle
     if device:
         labels = labels.where(kernels != "cupy", labels + " (CuPy ops)")
+        labels = labels.where(kernels != "graph", labels + " (graph)")
+        labels = labels.where(kernels != "graph-mixed", labels + " (graph, mixed)")
+        per_graph = _per_graph(df)
+        labels = labels.where(per_graph <= 1, labels.str.replace(")", "", regex=False)
+                              + ", " + per_graph.astype(str) + " a replay)")
     return df.solver.where(df.solver != "amg", labels)
 
 
@@ -275,8 +347,9 @@ def _plot(df: pd.DataFrame, figures: Path, name: str, title: str, device: bool =
 
 
 def _table(df: pd.DataFrame) -> pd.DataFrame:
-    cols = [c for c in ("n_vertices", "rho_mode", "one_minus_rho", "solver", "cycle", "kernels", "status", "iterations",
-                        "setup_s", "seconds", "residual", "levels") if c in df.columns]
+    cols = [c for c in ("n_vertices", "rho_mode", "one_minus_rho", "solver", "cycle", "kernels", "per_graph", "status",
+                        "iterations", "setup_s", "seconds", "residual", "levels", "bytes_per_iteration",
+                        "bandwidth_fraction") if c in df.columns]
     return df[cols]
 
 
@@ -302,9 +375,14 @@ def facts(tables) -> dict:
             "table": _table(df)}
 
 
+#: the device forms in the report's order: the graphs first (mixed precision, then float64), then
+#: the eager fused kernels, then CuPy's operations
+FORM_RANK = {"graph-mixed": 0, "graph": 1, "fused": 2, "cupy": 3}
+
+
 def gpu_facts(tables) -> dict:
-    """At the largest size, for each ρ: every AMG row (the fused form first, then CuPy's; the
-    V-cycle first in each) with the CG rows of the same size and ρ beside it."""
+    """At the largest size, for each ρ: every AMG row (in `FORM_RANK`'s order; the V-cycle first
+    in each) with the CG rows of the same size and ρ beside it; and the copy bandwidth measured."""
     df = tables["gpu.csv"]
     cycle, kernels = _amg_form(df)
     ok = df.assign(cycle=cycle, kernels=kernels)[df.status == "ok"]
@@ -314,12 +392,15 @@ def gpu_facts(tables) -> dict:
         rows = big[big.rho_mode == rho_kind]
         g = rows[rows.solver != "amg"].set_index("solver")
         amg_rows = rows[rows.solver == "amg"]
-        amg_rows = amg_rows.iloc[np.lexsort(((amg_rows.cycle != "V").values, (amg_rows.kernels == "cupy").values))]
+        form_rank = amg_rows.kernels.map(FORM_RANK).fillna(len(FORM_RANK)).values
+        amg_rows = amg_rows.iloc[np.lexsort((_per_graph(amg_rows).values, (amg_rows.cycle != "V").values, form_rank))]
         for a in amg_rows.itertuples():
             lines.append({"rho_kind": rho_kind, "one_minus_rho": rows.one_minus_rho.iloc[0], "amg": a,
                           "others": [(o.replace("_", " "), g.loc[o, "seconds"]) for o in ("warp_cg", "cupy_cg")
                                      if o in g.index]})
-    return {"n": int(big.n_vertices.max()) if len(big) else 0, "lines": lines, "table": _table(df)}
+    copy = df.copy_GBps.dropna() if "copy_GBps" in df.columns else pd.Series(dtype=float)
+    return {"n": int(big.n_vertices.max()) if len(big) else 0, "lines": lines, "table": _table(df),
+            "copy_GBps": float(copy.iloc[0]) if len(copy) else None}
 
 
 def report(folder: Path, figures: Path) -> str:

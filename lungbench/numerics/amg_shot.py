@@ -46,7 +46,30 @@ def pcg_shot(hierarchy: AmgHierarchy, K, t: np.ndarray, E: sp.csr_matrix, force:
     x, iterations = pcg_loop(hierarchy, Kd, b, lambda r: float(xp.abs(td * r).max()) <= limit, max_iterations, cycle)
     synchronize(xp)
     seconds = time.perf_counter() - t0
-    shot = t * (x if xp is np else xp.asnumpy(x))
+    return _checked(t * (x if xp is np else xp.asnumpy(x)), E, force, tol, iterations, seconds)
+
+
+def pcg_shot_graphed(solver, t: np.ndarray, E: sp.csr_matrix, force: float = 1.0, tol: float = 1e-6,
+                     max_iterations: int = 500) -> AmgSolve:
+    """`pcg_shot` with the V-cycle, an iteration replayed as a CUDA graph
+    (`lungbench.numerics.kernels.pcg_graph_cupy.GraphedPcg` ``solver``, built on the hierarchy
+    whose finest operator is this K): the same stopping test, evaluated on the device and read
+    once a replay; the same check of the shooting residual on the host in float64."""
+    import cupy as cp
+
+    td = cp.asarray(t)
+    b = cp.asarray(np.full(len(t), float(force)) / t)
+    synchronize(cp)
+    t0 = time.perf_counter()
+    solve = solver.solve(b, 0.5 * tol * force, max_iterations, scale=td)
+    synchronize(cp)
+    seconds = time.perf_counter() - t0
+    return _checked(t * cp.asnumpy(solve.x), E, force, tol, solve.iterations, seconds)
+
+
+def _checked(shot: np.ndarray, E: sp.csr_matrix, force: float, tol: float, iterations: int, seconds: float) -> AmgSolve:
+    """The solve, once its shooting residual ``max|f + Eᵀ shot − shot| / f`` (float64, on the
+    host) is at most ``tol``."""
     true_residual = float(np.abs(force + E.T @ shot - shot).max() / force)
     if true_residual > tol:
         raise NumericalFailure(f"AMG-CG did not reach tol={tol} in {iterations} iterations (residual {true_residual:.2e})")

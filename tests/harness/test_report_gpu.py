@@ -45,9 +45,22 @@ def test_each_gpu_study_names_the_card_of_its_own_run(tmp_path):
     pd.concat([rows, fused]).to_csv(gpu / "shot_solve" / "gpu.csv", index=False)
     write_report(results)
     text = (results / "REPORT.md").read_text()
-    assert "physical ρ (1 − ρ = 1.6e-05) on Card B: AMG-CG, V-cycle, 30.0 ms" in text
+    assert "physical ρ (1 − ρ = 1.6e-05) on Card B: AMG-CG, V-cycle (fused kernels), 30.0 ms" in text
     assert "warp cg 660.0 ms (22.0× AMG)" in text  # the same run's CGs against the fused form
     assert "AMG-CG, V-cycle (CuPy's operations), 90.0 ms" in text and "warp cg 660.0 ms (7.3× AMG)" in text
+    # the graph forms first, each with its bytes an iteration against the copy bandwidth of the run
+    amg = rows[rows.solver == "amg"]
+    graphs = [amg.assign(kernels=k, per_graph=p, seconds=sec, bytes_per_iteration=b, copy_GBps=3000.0,
+                         bandwidth_fraction=b * 30 / sec / 3e12)
+              for k, p, sec, b in (("graph", 1, 0.02, 1.8e9), ("graph-mixed", 1, 0.015, 1.4e9), ("graph", 5, 0.019, 1.8e9))]
+    pd.concat([rows, fused, *graphs]).to_csv(gpu / "shot_solve" / "gpu.csv", index=False)
+    write_report(results)
+    text = (results / "REPORT.md").read_text()
+    line = "physical ρ (1 − ρ = 1.6e-05) on Card B: AMG-CG, V-cycle (a CUDA graph, float32 matrices in the cycle), 15.0 ms"
+    assert line in text and "1.40 GB an iteration, 93 % of the copy bandwidth" in text  # 1.4e9 * 30 / 0.015 / 3e12
+    assert "V-cycle (a CUDA graph, float64), 20.0 ms" in text and "V-cycle (a CUDA graph, float64), 5 iterations a replay, 19.0 ms" in text
+    assert text.index("float32 matrices in the cycle), 15.0 ms") < text.index("float64), 20.0 ms") < text.index("V-cycle (fused kernels), 30.0 ms")
+    assert "a device copy's bandwidth measured in the same run: 3000 GB/s" in text
 
 
 def test_the_gpu_solve_table_says_jacobi_counts_are_checked_in_batches(tmp_path):

@@ -62,22 +62,23 @@ def _kernel(kind: str):
     return _FUNCTIONS[kind]
 
 
-def check_in_child(timeout_s: float = 120.0) -> str | None:
-    """None when every fused step agrees with SciPy, checked in a separate Python process; else
-    the reason. A kernel fault on a GPU (an illegal address) poisons the CUDA context of its
-    process for good, so a caller about to time these kernels beside other GPU work checks them
-    here first and keeps its own process clean."""
+def check_in_child(timeout_s: float = 120.0, module: str = __name__, what: str = "the fused CSR kernels") -> str | None:
+    """None when ``python -m module`` (by default this module's check: every fused step against
+    SciPy) passes in a separate Python process; else the reason, naming ``what``. A kernel fault
+    on a GPU (an illegal address) poisons the CUDA context of its process for good, so a caller
+    about to time kernels beside other GPU work checks them here first and keeps its own process
+    clean."""
     import subprocess
     import sys
 
     try:
-        done = subprocess.run([sys.executable, "-m", __name__], capture_output=True, text=True, timeout=timeout_s)
+        done = subprocess.run([sys.executable, "-m", module], capture_output=True, text=True, timeout=timeout_s)
     except subprocess.TimeoutExpired:
-        return f"the fused CSR kernels' check took over {timeout_s:g} s"
+        return f"the check of {what} took over {timeout_s:g} s"
     if done.returncode == 0:
         return None
     lines = (done.stderr or done.stdout).strip().splitlines()
-    return f"the fused CSR kernels failed their check in a separate process: {lines[-1] if lines else done.returncode}"
+    return f"{what} failed their check in a separate process: {lines[-1] if lines else done.returncode}"
 
 
 def _random_rows(rows: int, cols: int, per_row: int, rng):
