@@ -47,8 +47,10 @@ KERNELS = ("cupy", "fused")
 #: the V-cycle with one iteration replayed as a CUDA graph (`lungbench.numerics.kernels.pcg_graph_cupy`),
 #: after the fused rows and only once its own check has passed in a separate process: ``kernels``
 #: ``graph`` (float64) or ``graph-mixed`` (float32 matrices in the V-cycle), ``per_graph``
-#: iterations a replay, each followed by one read of the device's stopping flag
-GRAPH_FORMS = (("graph", "float64", 1), ("graph", "float64", 5), ("graph-mixed", "mixed", 1))
+#: iterations a replay, each followed by one read of the device's stopping flag; ``sweeps`` Jacobi
+#: sweeps a side of each coarse correction (the hierarchy's 2, or 1: more iterations, fewer bytes each)
+GRAPH_FORMS = (("graph", "float64", 1, 2), ("graph", "float64", 5, 2), ("graph-mixed", "mixed", 1, 2),
+               ("graph-mixed", "mixed", 1, 1))
 
 
 def steps(cfg: dict, gpu: bool = False) -> int:
@@ -194,13 +196,15 @@ def _graph_rows(cfg: dict, systems: dict, copy_bps: float) -> tuple[list[dict], 
     rows, float64_bytes = [], {}
     for (n, rho_kind), system in systems.items():
         rho, E, K, t, hierarchy, setup = system
-        for kernels, precision, per_graph in GRAPH_FORMS:
-            row = dict(cycle="V", kernels=kernels, per_graph=per_graph, setup_s=setup, levels=hierarchy.n_levels)
+        for kernels, precision, per_graph, sweeps in GRAPH_FORMS:
+            row = dict(cycle="V", kernels=kernels, per_graph=per_graph, sweeps=sweeps, setup_s=setup,
+                       levels=hierarchy.n_levels)
             if reason:
                 rows.append(_row(n, rho_kind, rho, cfg["device"], "amg", status="skipped", reason=reason, **row))
                 continue
             try:
-                solver = pcg_graph_cupy.GraphedPcg(hierarchy.with_fused(True), precision=precision, per_graph=per_graph)
+                solver = pcg_graph_cupy.GraphedPcg(hierarchy.with_fused(True), precision=precision, per_graph=per_graph,
+                                                   sweeps=sweeps)
                 amg_shot.pcg_shot_graphed(solver, t, E, tol=cfg["tol"])  # records the graph
                 r = amg_shot.pcg_shot_graphed(solver, t, E, tol=cfg["tol"])
             except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
@@ -211,7 +215,7 @@ def _graph_rows(cfg: dict, systems: dict, copy_bps: float) -> tuple[list[dict], 
             rows.append(_row(n, rho_kind, rho, cfg["device"], "amg", status="ok", iterations=r.iterations,
                              seconds=r.seconds, residual=r.residual, bytes_per_iteration=bytes_, copy_GBps=copy_bps / 1e9,
                              bandwidth_fraction=bytes_ * r.iterations / r.seconds / copy_bps, **row))
-            if precision == "float64":
+            if precision == "float64" and sweeps == hierarchy.sweeps:
                 float64_bytes[n, rho_kind] = bytes_
             del solver
     return rows, float64_bytes
@@ -320,6 +324,9 @@ def solver_labels(df: pd.DataFrame, device: bool = False) -> pd.Series:
         per_graph = _per_graph(df)
         labels = labels.where(per_graph <= 1, labels.str.replace(")", "", regex=False)
                               + ", " + per_graph.astype(str) + " a replay)")
+        if "sweeps" in df.columns:
+            one = pd.to_numeric(df.sweeps, errors="coerce") == 1
+            labels = labels.where(~one, labels.str.replace(")", "", regex=False) + ", 1 sweep)")
     return df.solver.where(df.solver != "amg", labels)
 
 
@@ -347,7 +354,7 @@ def _plot(df: pd.DataFrame, figures: Path, name: str, title: str, device: bool =
 
 
 def _table(df: pd.DataFrame) -> pd.DataFrame:
-    cols = [c for c in ("n_vertices", "rho_mode", "one_minus_rho", "solver", "cycle", "kernels", "per_graph", "status",
+    cols = [c for c in ("n_vertices", "rho_mode", "one_minus_rho", "solver", "cycle", "kernels", "per_graph", "sweeps", "status",
                         "iterations", "setup_s", "seconds", "residual", "levels", "bytes_per_iteration",
                         "bandwidth_fraction") if c in df.columns]
     return df[cols]

@@ -53,6 +53,8 @@ def test_each_gpu_study_names_the_card_of_its_own_run(tmp_path):
     graphs = [amg.assign(kernels=k, per_graph=p, seconds=sec, bytes_per_iteration=b, copy_GBps=3000.0,
                          bandwidth_fraction=b * 30 / sec / 3e12)
               for k, p, sec, b in (("graph", 1, 0.02, 1.8e9), ("graph-mixed", 1, 0.015, 1.4e9), ("graph", 5, 0.019, 1.8e9))]
+    graphs.append(amg.assign(kernels="graph-mixed", per_graph=1, sweeps=1, seconds=0.017, bytes_per_iteration=1.0e9,
+                             copy_GBps=3000.0, bandwidth_fraction=1.0e9 * 41 / 0.017 / 3e12, iterations=41))
     pd.concat([rows, fused, *graphs]).to_csv(gpu / "shot_solve" / "gpu.csv", index=False)
     write_report(results)
     text = (results / "REPORT.md").read_text()
@@ -61,6 +63,11 @@ def test_each_gpu_study_names_the_card_of_its_own_run(tmp_path):
     assert "V-cycle (a CUDA graph, float64), 20.0 ms" in text and "V-cycle (a CUDA graph, float64), 5 iterations a replay, 19.0 ms" in text
     assert text.index("float32 matrices in the cycle), 15.0 ms") < text.index("float64), 20.0 ms") < text.index("V-cycle (fused kernels), 30.0 ms")
     assert "a device copy's bandwidth measured in the same run: 3000 GB/s" in text
+    assert "V-cycle (a CUDA graph, float32 matrices in the cycle), 1 sweep a side, 17.0 ms (41 iterations" in text
+    from lungbench.experiments.shot_solve import solver_labels
+
+    labels = set(solver_labels(pd.read_csv(gpu / "shot_solve" / "gpu.csv"), device=True))
+    assert {"amg-V (graph, mixed)", "amg-V (graph, mixed, 1 sweep)", "amg-V (graph, 5 a replay)"} <= labels
 
 
 def test_the_gpu_solve_table_says_jacobi_counts_are_checked_in_batches(tmp_path):

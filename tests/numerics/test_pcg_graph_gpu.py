@@ -79,3 +79,19 @@ def test_bad_arguments_say_what_to_give():
         GraphedPcg(h, precision="half")
     with pytest.raises(ValueError, match="per_graph = 0"):
         GraphedPcg(h, per_graph=0)
+    with pytest.raises(ValueError, match="sweeps = 0: at least one Jacobi sweep"):
+        GraphedPcg(h, sweeps=0)
+
+
+def test_one_sweep_a_side_still_solves_to_the_direct_solve():
+    from lungbench.numerics import amg, amg_shot
+    from lungbench.numerics.kernels.pcg_graph_cupy import GraphedPcg
+    from lungbench.numerics.shooting.solvers import solve_direct
+
+    mesh, S, E, K, t = _shot_system()
+    h = amg.AmgHierarchy(K, device="cuda:0")
+    two = amg_shot.pcg_shot_graphed(GraphedPcg(h, precision="mixed"), t, E, tol=1e-8)
+    one = amg_shot.pcg_shot_graphed(GraphedPcg(h, precision="mixed", sweeps=1), t, E, tol=1e-8)
+    exact = solve_direct(E, strain=S, adjacency=mesh.adjacency).shot
+    assert one.residual <= 1e-8 and np.abs(one.shot - exact).max() / np.abs(exact).max() < 1e-8 / 1e-5
+    assert one.iterations > two.iterations  # a weaker smoother: more iterations, each cheaper

@@ -276,11 +276,12 @@ class GraphedPcg:
 
     ``A``: CG's operator on the device (a `FusedCsr` or CuPy CSR; None: the hierarchy's finest
     operator); ``precision``: of the V-cycle's matrices (`PRECISIONS`); ``per_graph``: iterations
-    recorded in one graph (the device's flag is read after each replay). The graph is recorded on
+    recorded in one graph (the device's flag is read after each replay); ``sweeps``: Jacobi sweeps
+    before and after each coarse correction (None: the hierarchy's; its levels do not depend on them). The graph is recorded on
     the first `solve` and replayed by every later one (the right-hand side is copied into its
     buffer)."""
 
-    def __init__(self, hierarchy, A=None, precision: str = "float64", per_graph: int = 1):
+    def __init__(self, hierarchy, A=None, precision: str = "float64", per_graph: int = 1, sweeps: int | None = None):
         import cupy as cp
 
         if hierarchy.xp is np:
@@ -289,7 +290,10 @@ class GraphedPcg:
             raise ValueError(f"unknown precision {precision!r}; valid: {', '.join(PRECISIONS)}")
         if per_graph < 1:
             raise ValueError(f"per_graph = {per_graph}: at least one iteration a graph")
-        self.precision, self.per_graph, self.sweeps = precision, per_graph, hierarchy.sweeps
+        self.sweeps = hierarchy.sweeps if sweeps is None else int(sweeps)
+        if self.sweeps < 1:
+            raise ValueError(f"sweeps = {sweeps}: at least one Jacobi sweep before and after a coarse correction")
+        self.precision, self.per_graph = precision, per_graph
         value = "f32" if precision == "mixed" else "f64"
         self.A = _DeviceCsr(hierarchy.levels[0].A if A is None else A, "f64")
         self.levels = []
