@@ -108,6 +108,13 @@ def _job_ticks(kind: str) -> int:
     return len(GIVEN_EI_METHODS) if kind == "given" else 1
 
 
+def _job_cost(kind: str, method: str) -> float:
+    """A job's rough cost, to hand the dearest out first: the dynamic (stateful) methods step
+    explicitly, tens of times a static method's time a lung, and a deep breath is longer still."""
+    stateful = bool(method) and _stateful(method)
+    return (10.0 if stateful else 1.0) * (2.0 if kind == "deep" else 1.0)
+
+
 def _jobs(cfg: dict) -> list[tuple]:
     """Every cached step of the study as ``(kind, case folder, lung index, method, params, options)``
     in the tables' order: per case and lung its methods (``tre``) and the methods given its EI
@@ -160,9 +167,9 @@ def run(cfg: dict, out: Path, progress=None) -> None:
                                        "(data/dirlab is used from the repository)"} for m in missing])
         return
     jobs = _jobs(cfg)
-    # no step times anything, so they may run side by side (the dynamic methods' are the dearest)
+    # no step times anything, so they may run side by side
     values = run_steps(_job, jobs, cfg["workers"], progress, ticks=[_job_ticks(j[0]) for j in jobs],
-                       costs=[10.0 if j[3] and _stateful(j[3]) else 1.0 for j in jobs])
+                       costs=[_job_cost(j[0], j[3]) for j in jobs])
     done = {(j[0], j[1], j[2], j[3], repr(sorted(j[4].items()))): v for j, v in zip(jobs, values)}
     rows, sets, vectors, surfaces = [], list(cfg["sets"]), [], None
     for folder in folders:
