@@ -49,6 +49,7 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
+from lungbench.geometry import decimation
 from lungbench.geometry.anatomy import hilum_vertices, hilum_vertices_like, lung_anatomy
 from lungbench.numerics.cavity import TETHER_STRENGTH, dome_warning, hilum_tether, thoracic_cavity
 from lungbench.numerics.elasticity import LINEAR_SOLVERS, solve_sliding, solve_traction, tet_mesh
@@ -57,6 +58,7 @@ from lungbench.core.errors import MeshError, UserError
 from lungbench.geometry.surface import surface_interpolation
 from lungbench.numerics.linear_motion import LinearMotion
 from lungbench.numerics.target_surface import TargetCavity
+from lungbench.numerics.tet_mesh import node_lungs
 from lungbench.contract.backends import cupy_device_skip
 from lungbench.contract.method import Method, warn_once
 from lungbench.physiology.scenario import point_compliance
@@ -145,9 +147,7 @@ class Fem(Method):
         self.tet = tet_mesh(solid.vertices, solid.faces)
         self.mesh_s = time.perf_counter() - t0
         nodes = self.tet.nodes
-        # each node belongs to the lung of its nearest surface vertex
-        _, nearest = cKDTree(mesh.vertices).query(nodes)
-        label = mesh.components[nearest]
+        label = node_lungs(self.tet, mesh)  # each node's lung
         S = np.empty(len(nodes))
         for c in range(mesh.n_components):
             S[label == c] = point_compliance(mesh, scenario, nodes[label == c], c)
@@ -306,14 +306,8 @@ def held_hilum(solid, mesh) -> np.ndarray:
 
 
 def coarser(mesh, n_vertices: int):
-    """The same shape with about ``n_vertices`` vertices (quadric-error decimation)."""
-    import fast_simplification
-
-    from lungbench.geometry.loading import repair
-
-    V, F = fast_simplification.simplify(mesh.vertices.astype(np.float64), mesh.faces.astype(np.int32),
-                                        target_reduction=1.0 - n_vertices / mesh.n_vertices)
+    """The same shape with about ``n_vertices`` vertices (`lungbench.geometry.decimation.coarser`)."""
     try:
-        return repair(np.asarray(V, dtype=float), np.asarray(F), name=f"{mesh.name} (coarse)")
+        return decimation.coarser(mesh, n_vertices)
     except MeshError as exc:
-        raise MeshError(f"fem: the decimated surface is not usable ({exc}); raise max_tet_vertices") from None
+        raise MeshError(f"fem: {exc}; raise max_tet_vertices") from None

@@ -132,28 +132,39 @@ def cubic_volume_coefficients(V0: np.ndarray, W: np.ndarray, F: np.ndarray) -> n
 def surface_interpolation(V: np.ndarray, F: np.ndarray, points: np.ndarray, candidates: int = 6):
     """``(faces, barycentric)``: for each point, the nearest of its ``candidates`` closest
     triangles (by centroid) and the barycentric coordinates of the point's projection onto it,
-    clamped to the triangle. Values on the surface then interpolate as ``Σ_k b_k·f[F[face, k]]``."""
+    clamped to the triangle. Values on the surface then interpolate as ``Σ_k b_k·f[F[face, k]]``.
+
+    Each face's edge vectors and Gram matrix are computed once (not once a candidate point), and
+    the centroid tree is queried on every core this process may use (the neighbours, so the
+    answer, do not depend on how many)."""
     from scipy.spatial import cKDTree
 
     a, b, c = face_corners(V, F)
-    _, near = cKDTree((a + b + c) / 3.0).query(points, k=min(candidates, len(F)))
+    e1, e2 = b - a, c - a
+    d11, d12, d22 = np.einsum("ij,ij->i", e1, e1), np.einsum("ij,ij->i", e1, e2), np.einsum("ij,ij->i", e2, e2)
+    det = d11 * d22 - d12 * d12
+    _, near = cKDTree((a + b + c) / 3.0).query(points, k=min(candidates, len(F)), workers=-1)
     near = near.reshape(len(points), -1)
     best_face = np.zeros(len(points), dtype=np.int64)
     best_bary = np.zeros((len(points), 3))
     best_dist = np.full(len(points), np.inf)
     for j in range(near.shape[1]):
         f = near[:, j]
-        p0, e1, e2 = a[f], b[f] - a[f], c[f] - a[f]
-        d = points - p0
-        d11, d12, d22 = np.einsum("ij,ij->i", e1, e1), np.einsum("ij,ij->i", e1, e2), np.einsum("ij,ij->i", e2, e2)
-        r1, r2 = np.einsum("ij,ij->i", d, e1), np.einsum("ij,ij->i", d, e2)
-        det = d11 * d22 - d12 * d12
-        u = (d22 * r1 - d12 * r2) / det
-        v = (d11 * r2 - d12 * r1) / det
-        bary = np.clip(np.column_stack([1 - u - v, u, v]), 0.0, None)
+        d = points - a[f]
+        fe1, fe2 = e1[f], e2[f]
+        r1, r2 = np.einsum("ij,ij->i", d, fe1), np.einsum("ij,ij->i", d, fe2)
+        g11, g12, g22, g = d11[f], d12[f], d22[f], det[f]
+        u = (g22 * r1 - g12 * r2) / g
+        v = (g11 * r2 - g12 * r1) / g
+        bary = np.empty((len(points), 3))
+        np.maximum(1 - u - v, 0.0, out=bary[:, 0])
+        np.maximum(u, 0.0, out=bary[:, 1])
+        np.maximum(v, 0.0, out=bary[:, 2])
         bary /= bary.sum(axis=1, keepdims=True)
-        closest = bary[:, :1] * a[f] + bary[:, 1:2] * b[f] + bary[:, 2:] * c[f]
-        dist = np.linalg.norm(points - closest, axis=1)
+        # the clamped point a + b₁·e1 + b₂·e2, its offset from the point: d − b₁·e1 − b₂·e2
+        d -= bary[:, 1:2] * fe1
+        d -= bary[:, 2:] * fe2
+        dist = np.einsum("ij,ij->i", d, d)
         better = dist < best_dist
         best_face[better], best_bary[better], best_dist[better] = f[better], bary[better], dist[better]
     return best_face, best_bary

@@ -99,3 +99,38 @@ def tet_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = 1.5, mi
     if cache:
         atomic_savez(path, nodes=mesh.nodes, tets=mesh.tets)
     return mesh
+
+
+#: each connected region of a solid is named by this many of its surface nodes' nearest mesh vertices
+REGION_VOTES = 8
+
+
+def node_lungs(tet: TetMesh, mesh) -> np.ndarray:
+    """The lung (component of ``mesh``: the surface the solid was made from, or a finer copy of it)
+    of each of ``tet``'s nodes. Each connected region of tetrahedra is one piece of a lung's solid,
+    named by the lung of the mesh vertex nearest to most of its first `REGION_VOTES` surface nodes
+    (found by brute force: no tree of a perhaps million-vertex mesh). Where the regions name fewer
+    lungs than the mesh has (a solid whose lungs touch and merged), each node takes its own nearest
+    mesh vertex's lung instead."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    n, T = len(tet.nodes), np.asarray(tet.tets)
+    pairs = np.concatenate([T[:, [i, j]] for i in range(4) for j in range(i + 1, 4)])
+    graph = sp.csr_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    count, region = connected_components(graph, directed=False)
+    surface = np.arange(min(tet.n_surface, n))
+    name = np.zeros(count, dtype=np.int64)
+    for r in range(count):
+        voters = surface[region[surface] == r][:REGION_VOTES]
+        if len(voters) == 0:  # a region with no surface node: its first node votes
+            voters = np.flatnonzero(region == r)[:1]
+        votes = [mesh.components[int(np.argmin(np.einsum("ij,ij->i", mesh.vertices - tet.nodes[k],
+                                                            mesh.vertices - tet.nodes[k])))] for k in voters]
+        name[r] = np.bincount(votes, minlength=mesh.n_components).argmax()
+    if len(set(name.tolist())) == mesh.n_components:
+        return name[region]
+    from scipy.spatial import cKDTree
+
+    _, nearest = cKDTree(mesh.vertices).query(tet.nodes, workers=-1)
+    return mesh.components[nearest]

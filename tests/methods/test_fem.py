@@ -127,6 +127,23 @@ def test_surface_interpolation_reproduces_linear_fields():
     assert np.allclose(bary.sum(axis=1), 1.0) and (bary >= 0).all()
 
 
+def test_surface_interpolation_finds_points_on_the_surface_exactly():
+    """A point on a triangle (a random convex combination of its corners) is its own projection:
+    the chosen face and barycentric coordinates give the point back, whichever face holds it."""
+    from lungbench.geometry.loading import load_mesh
+    from lungbench.geometry.surface import surface_interpolation
+
+    mesh = load_mesh("phantom:4000")
+    rng = np.random.default_rng(7)
+    faces = rng.integers(0, len(mesh.faces), size=3000)
+    weights = rng.dirichlet(np.ones(3), size=len(faces))
+    points = np.einsum("ik,ikj->ij", weights, mesh.vertices[mesh.faces[faces]])
+    face, bary = surface_interpolation(mesh.vertices, mesh.faces, points)
+    back = np.einsum("ik,ikj->ij", bary, mesh.vertices[mesh.faces[face]])
+    assert np.abs(back - points).max() < 1e-9 * np.abs(mesh.vertices).max()
+    assert (face == faces).mean() > 0.99  # the same face, but for points on a shared edge or corner
+
+
 def test_the_sliding_solve_agrees_between_amg_cg_and_the_direct_solver(phantom, monkeypatch):
     """The pyamg path works in the rotated (normal, tangent, tangent) dofs as well."""
     import lungbench.numerics.elasticity as elasticity

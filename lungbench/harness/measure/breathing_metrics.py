@@ -38,9 +38,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from scipy.spatial import cKDTree
 
 from lungbench.geometry.mesh import Mesh
+from lungbench.geometry.decimation import coarser
+from lungbench.numerics.tet_mesh import node_lungs
 from lungbench.geometry.surface import surface_interpolation
 from lungbench.numerics.tet_mesh import TetMesh, tet_mesh
 
@@ -167,16 +168,6 @@ def p1_laplacian(nodes: np.ndarray, tets: np.ndarray) -> sp.csr_matrix:
     return sp.coo_matrix((local.reshape(-1), (rows, cols)), shape=(N, N)).tocsr()
 
 
-def _coarser_surface(mesh: Mesh, n_vertices: int) -> Mesh:
-    import fast_simplification
-
-    from lungbench.geometry.loading import repair
-
-    V, F = fast_simplification.simplify(mesh.vertices.astype(np.float64), mesh.faces.astype(np.int32),
-                                        target_reduction=1.0 - n_vertices / mesh.n_vertices)
-    return repair(np.asarray(V, dtype=float), np.asarray(F), name=f"{mesh.name} (coarse)")
-
-
 _VOLUME_MESHES: dict = {}
 
 
@@ -191,25 +182,13 @@ def volume_mesh(mesh: Mesh, max_tet_vertices: int = 20000) -> VolumeMesh:
 
 
 def _build_volume_mesh(mesh: Mesh, max_tet_vertices: int) -> VolumeMesh:
-    from scipy.sparse.csgraph import connected_components
-
-    solid = mesh if mesh.n_vertices <= max_tet_vertices else _coarser_surface(mesh, max_tet_vertices)
+    solid = mesh if mesh.n_vertices <= max_tet_vertices else coarser(mesh, max_tet_vertices)
     tet = tet_mesh(solid.vertices, solid.faces)
     face = bary = None
     if solid is not mesh:
         face, bary = surface_interpolation(mesh.vertices, mesh.faces, solid.vertices)
-    # the lungs are the connected pieces of the tet mesh; each is named by the lung of the mesh
-    # vertex nearest to its surface nodes
     N = len(tet.nodes)
-    pairs = tet.tets[:, [0, 0, 0, 1, 1, 2]], tet.tets[:, [1, 2, 3, 2, 3, 3]]
-    graph = sp.coo_matrix((np.ones(pairs[0].size), (pairs[0].ravel(), pairs[1].ravel())), shape=(N, N))
-    _, piece = connected_components(graph, directed=False)
-    _, nearest = cKDTree(mesh.vertices).query(tet.nodes[: tet.n_surface])
-    name = np.zeros(piece.max() + 1, dtype=int)
-    for p in range(piece.max() + 1):
-        votes = mesh.components[nearest[piece[: tet.n_surface] == p]]
-        name[p] = np.bincount(votes, minlength=mesh.n_components).argmax() if len(votes) else 0
-    lung = name[piece]
+    lung = node_lungs(tet, mesh)  # the lungs are the connected pieces of the tet mesh
     vm = VolumeMesh(tet, lung, lung[tet.tets[:, 0]], np.abs(tet_volumes(tet.nodes, tet.tets)), face, bary)
     K = p1_laplacian(tet.nodes, tet.tets)
     n = tet.n_surface
