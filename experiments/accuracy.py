@@ -18,6 +18,7 @@ from lungbench.harness.io.results import write_table
 from lungbench.harness.report.study_text import Tables, render
 from lungbench.harness.measure.rigid import without_rigid
 from lungbench.harness.run.runner import RunSpec, cached_mesh, current_session
+from lungbench.harness.run.step_pool import run_steps
 from lungbench.harness.run.steps import cached_step
 
 ORDER = 50  # place in `make bench` (lower runs first)
@@ -35,6 +36,9 @@ DEFAULTS = {
                     "variants": [{"poisson": 0.3}, {"poisson": 0.45}, {"constraint": "minimal"}]}],
     "spread_mesh": "",  # where the variants' spread is measured ("" = the first of meshes)
     "methods": [],  # [{method, params}]
+    # worker processes for the meshes' comparisons and the spreads (0: one per core; 1: one after
+    # another here): the same rows either way (`lungbench.harness.run.step_pool`)
+    "workers": 0,
 }
 COLUMNS = ["mesh", "reference", "short_label", "status", "mean_fem_nrmse_rigid", "peak_fem_nrmse_rigid",
            "peak_fem_angle_rigid_deg", "mean_fem_nrmse", "peak_fem_nrmse", "peak_fem_angle_deg", "max_volume_error",
@@ -92,17 +96,36 @@ def compare_step(study: str, name: str, specs, refs, progress=None) -> list[dict
     return cached_step(study, name, config, compute, progress, ticks=len(specs) + len(refs))
 
 
+def _references_on(cfg: dict, mesh: str, usable) -> list[RunSpec]:
+    return [RunSpec(mesh, e["method"], e["params"], cfg["scenario"], {}, dict(cfg["schedule"])) for e in usable]
+
+
+def _compare_job(cfg: dict, mesh: str, progress=None) -> list[dict]:
+    """Every method against every usable reference on ``mesh`` (one cached step; module-level,
+    so a worker process can run it)."""
+    usable = [e for e, reason in references(cfg) if not reason]
+    return compare_step(NAME, mesh, _specs(cfg, mesh), _references_on(cfg, mesh, usable), progress)
+
+
+def _spread_job(spec: RunSpec, variants: list, base, progress=None) -> list[dict]:
+    """A reference's own variants against it (one cached step)."""
+    return cached_step(NAME, f"{spec.mesh}|spread|{spec.params}", {"reference": spec.to_dict(), "variants": variants},
+                       lambda: variant_spread(spec, variants, base=base, progress=progress), progress,
+                       ticks=len(variants))
+
+
 def run(cfg: dict, out: Path, progress=None) -> None:
     usable = [e for e, reason in references(cfg) if not reason]
     missing = [{"reference": f"{e['method']}{e['params']}", "reason": reason} for e, reason in references(cfg) if reason]
     for m in missing:  # the bench's tally lists them beside the runs
         current_session().note({"short_label": m["reference"], "status": "skipped", "reason": m["reason"]})
-    summaries, frames, pictures, strip, spread = [], [], {}, {}, []
-    for mesh in cfg["meshes"]:
-        refs = [RunSpec(mesh, e["method"], e["params"], cfg["scenario"], {}, dict(cfg["schedule"])) for e in usable]
-        specs = _specs(cfg, mesh)
-
-        per_reference = compare_step(NAME, mesh, specs, refs, progress)
+    summaries, frames, pictures, strip, spread_jobs = [], [], {}, {}, []
+    # each mesh's comparison is one cached step, and nothing here is timed but each run's own
+    # prepare and frames: the meshes run side by side on `workers` processes
+    per_mesh = run_steps(_compare_job, [(cfg, mesh) for mesh in cfg["meshes"]], cfg["workers"], progress,
+                         forward_progress=True)
+    for mesh, per_reference in zip(cfg["meshes"], per_mesh):
+        refs = _references_on(cfg, mesh, usable)
         for k, (entry, part) in enumerate(zip(usable, per_reference)):
             summaries += part["summaries"]
             frames += part["rows"]
@@ -116,13 +139,9 @@ def run(cfg: dict, out: Path, progress=None) -> None:
                 strip = {label: (part["mids"][label], peaks[label]) for label in names}
             if mesh == _spread_mesh(cfg) and entry["variants"]:
                 base = peaks.get(part["summaries"][0]["short_label"]) if part["summaries"] else None
-                spec = refs[k]
-
-                def spread_rows(spec=spec, entry=entry, base=base):
-                    return variant_spread(spec, entry["variants"], base=base, progress=progress)
-
-                spread += cached_step(NAME, f"{mesh}|spread|{spec.params}", {"reference": spec.to_dict(),
-                                      "variants": entry["variants"]}, spread_rows, progress, ticks=len(entry["variants"]))
+                spread_jobs.append((refs[k], entry["variants"], base))
+    spread = [r for rows in run_steps(_spread_job, spread_jobs, cfg["workers"], progress, forward_progress=True)
+              for r in rows]
     write_table(out / "summary.csv", [{c: s.get(c) for c in COLUMNS} for s in summaries])
     write_table(out / "reference_spread.csv", [{c: r.get(c) for c in SPREAD_COLUMNS} for r in spread])
     if missing:

@@ -17,6 +17,12 @@ def square_noting(k: int, word: str) -> dict:
     return {"k": k, "square": k * k}
 
 
+def moves_the_bar(k: int, progress=None) -> int:
+    progress.set_postfix_str(f"job {k}", refresh=True)
+    progress.update(k)
+    return k
+
+
 def fails_on_three(k: int) -> int:
     if k == 3:
         raise UserError("job 3: the input is wrong (fix it)")
@@ -67,3 +73,18 @@ def test_worker_count():
     assert worker_count(4, 0) == 1
     with pytest.raises(UserError, match="workers = -1"):
         worker_count(-1, 5)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_step_that_moves_the_bar_moves_this_process_s_bar(workers):
+    class Named(Bar):
+        def __init__(self):
+            super().__init__()
+            self.texts = []
+
+        def set_postfix_str(self, text, refresh=True):
+            self.texts.append(text)
+
+    bar = Named()
+    assert run_steps(moves_the_bar, [(k,) for k in range(1, 5)], workers, bar, forward_progress=True) == [1, 2, 3, 4]
+    assert bar.n == 10 and sorted(bar.texts) == ["job 1", "job 2", "job 3", "job 4"]
