@@ -105,7 +105,7 @@ def _content_hash(lung) -> str:
 
 def _job_ticks(kind: str) -> int:
     """How far a job moves the bar (`steps` is their sum)."""
-    return len(GIVEN_EI_METHODS) if kind == "given" else 1
+    return {"given": len(GIVEN_EI_METHODS), "baseline": 0}.get(kind, 1)
 
 
 def _job_cost(kind: str, method: str) -> float:
@@ -116,13 +116,15 @@ def _job_cost(kind: str, method: str) -> float:
 
 
 def _jobs(cfg: dict) -> list[tuple]:
-    """Every cached step of the study as ``(kind, case folder, lung index, method, params, options)``
-    in the tables' order: per case and lung its methods (``tre``) and the methods given its EI
-    surface (``given``), then every method's deep breath on the ``deep_cases`` lungs (``deep``)."""
+    """Every step of the study as ``(kind, case folder, lung index, method, params, options)`` in
+    the tables' order: per case and lung its baselines (``baseline``), its methods (``tre``) and the
+    methods given its EI surface (``given``), then every method's deep breath on the ``deep_cases``
+    lungs (``deep``)."""
     options = {"schedule": dict(cfg["schedule"]), "sets": list(cfg["sets"]), "deep_fps": cfg["deep_fps"]}
     jobs = []
     for folder in _case_folders(cfg):
         for i, lung in enumerate(read_case(folder).lungs):
+            jobs.append(("baseline", str(folder), i, "", {}, options))
             jobs += [("tre", str(folder), i, m, p, options) for m, p in _runs(cfg, folder)]
             if _given_ei(cfg, folder) and lung.ei_mesh_path is not None:
                 jobs.append(("given", str(folder), i, "", {}, options))
@@ -133,8 +135,9 @@ def _jobs(cfg: dict) -> list[tuple]:
 
 
 def _job(kind: str, folder: str, index: int, method: str, params: dict, options: dict):
-    """One cached step (`_jobs`): the rows of a method on a lung, of the given-EI methods on it, or
-    the row of a method's deep breath. Module-level, so a worker process can run it."""
+    """One step (`_jobs`): a lung's baseline rows, or (cached) the rows of a method on it, of the
+    given-EI methods on it, or the row of a method's deep breath. Module-level, so a worker
+    process can run it."""
     case = read_case(Path(folder))
     lung = case.lungs[index]
     mesh = lung.load_mesh()
@@ -148,6 +151,8 @@ def _job(kind: str, folder: str, index: int, method: str, params: dict, options:
                            lambda: deep_row(base, lung, case.posture, method, params, schedule))
     base = {"case": case.name, "lung": lung.name, "side": lung.side, "posture": case.posture,
             "dV_asked_ml": lung.delta_volume_ml, "rest_volume_ml": mesh.volume / 1000.0}
+    if kind == "baseline":  # zero motion, uniform scaling, the affine floor: not cached (no method runs)
+        return baseline_rows(base, lung, mesh, sets)
     if kind == "given":
         key = {"lung": _content_hash(lung), "ei": hashlib.sha256(lung.ei_mesh_path.read_bytes()).hexdigest()[:20],
                "posture": case.posture, "side": lung.side, "methods": list(GIVEN_EI_METHODS), "sets": sets}
@@ -171,15 +176,12 @@ def run(cfg: dict, out: Path, progress=None) -> None:
     values = run_steps(_job, jobs, cfg["workers"], progress, ticks=[_job_ticks(j[0]) for j in jobs],
                        costs=[_job_cost(j[0], j[3]) for j in jobs])
     done = {(j[0], j[1], j[2], j[3], repr(sorted(j[4].items()))): v for j, v in zip(jobs, values)}
-    rows, sets, vectors, surfaces = [], list(cfg["sets"]), [], None
+    rows, vectors, surfaces = [], [], None
     for folder in folders:
         case = read_case(folder)
         for i, lung in enumerate(case.lungs):
             first = len(rows)
-            mesh = lung.load_mesh()
-            base = {"case": case.name, "lung": lung.name, "side": lung.side, "posture": case.posture,
-                    "dV_asked_ml": lung.delta_volume_ml, "rest_volume_ml": mesh.volume / 1000.0}
-            rows += baseline_rows(base, lung, mesh, sets)
+            rows += done["baseline", str(folder), i, "", "[]"]
             for method, params in _runs(cfg, folder):
                 rows += done["tre", str(folder), i, method, repr(sorted(params.items()))]
             rows += done.get(("given", str(folder), i, "", "[]"), [])
