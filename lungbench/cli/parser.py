@@ -6,6 +6,7 @@ import argparse
 
 from lungbench.cli import commands as c
 from lungbench.cli.landmarks import add_deform_options, add_landmarks_command
+from lungbench.harness import compare_rules
 from lungbench.harness.compare_rules import MIN_SECONDS
 
 BUILT_IN_MESHES = ("phantom:N, anatomical:N (each also -left:N and -pair:N) or irregular:<mesh>:<N>[:<seed>], "
@@ -151,7 +152,8 @@ def _add_run_commands(sub) -> None:
     s = sub.add_parser("compare", help="compare two results folders; exit 1 on a regression")
     s.add_argument("old", help="the reference results folder")
     s.add_argument("new", help="the results folder to check")
-    s.add_argument("--factor", type=float, default=1.5, help="timing ratio listed beyond this (default 1.5)")
+    s.add_argument("--factor", type=float, default=compare_rules.FACTOR,
+                   help=f"timing ratio listed beyond this (default {compare_rules.FACTOR:g}: the noise of two idle runs)")
     s.add_argument("--tolerance", type=float, default=1e-6,
                    help="relative tolerance of non-timing numbers (default 1e-6)")
     s.add_argument("--min-seconds", type=float, default=MIN_SECONDS,

@@ -19,7 +19,8 @@ repeats as a last resort. Then:
   the same machine (the CPU model and core count, and the GPU, of their ``metadata.json``), and
   only listed when they do not (or with ``ignore_timings``); timings under ``min_seconds`` in
   both are noise and not judged; rates derived from timings (``fps``, ``speedup``, ...) are not
-  judged at all;
+  judged at all, nor are the timings of tables timed beside other workers
+  (`lungbench.harness.compare_rules.CONCURRENTLY_TIMED`: ``accuracy``);
 * a run ``ok`` in OLD and not ``ok`` in NEW is a new failure; a row of OLD missing from NEW, or
   a table of OLD that ``bench`` writes (`bench_writes`) missing from NEW, is missing. Both
   are regressions. A table that another tool wrote into OLD (``viewer_frame_times.csv``, from
@@ -195,7 +196,7 @@ def _number(v):
     return x
 
 
-def compare_folders(old, new, factor: float = 1.5, tolerance: float = 1e-6, min_seconds: float = rules.MIN_SECONDS,
+def compare_folders(old, new, factor: float = rules.FACTOR, tolerance: float = 1e-6, min_seconds: float = rules.MIN_SECONDS,
                     ignore_timings: bool = False) -> Comparison:
     old, new = Path(old), Path(new)
     for f in (old, new):
@@ -272,7 +273,8 @@ def _compare_table(name, a, b, result, factor, tolerance, min_seconds, smoke=Fal
                 continue
             va, vb = ra[c], rb[c]
             if is_timing(c):
-                _timing(where, c, va, vb, result, factor, min_seconds)
+                if not rules.timed_concurrently(name):
+                    _timing(where, c, va, vb, result, factor, min_seconds)
                 continue
             xa, xb = _number(va), _number(vb)
             if xa is not None and xb is not None and not isinstance(va, str) and not isinstance(vb, str):

@@ -19,6 +19,10 @@ are judged by these rules instead of the general tolerance (`lungbench.harness.c
   (`TABLE_TOLERANCES`), read from the shipped config (its smoke version for a smoke
   folder). With neither, the residual is judged as any number.
 
+* **Timings** are ratios, listed beyond `FACTOR` (the noise measured between two idle runs on the
+  CI machine), not judged under `MIN_SECONDS` in both folders, and not compared at all in tables
+  timed beside other workers (`CONCURRENTLY_TIMED`).
+
 These rules never loosen any other column.
 """
 from __future__ import annotations
@@ -31,6 +35,16 @@ import re
 #: milliseconds varies by several times between two idle runs on the same 2-core VM (measured
 #: 1.5 -> 6.7 ms for one solve: scheduler and cache noise, not a change in the code)
 MIN_SECONDS = 0.02
+
+#: a timing is listed (and, on the same machine, judged) beyond this ratio new/old either way:
+#: two idle runs of the same commit on the same 2-core VM differed by up to x1.66 on one run's
+#: prepare or frames (fem's prepare at 255 vertices 45 -> 75 ms, a mass_spring prepare 0.35 ->
+#: 0.57 s; `make bench` at e58fdb3 against the reference made at b4907e8)
+FACTOR = 2.0
+#: tables whose times are each run's own but measured while another worker process ran another
+#: run (the study's steps run side by side: `lungbench.harness.run.step_pool`): their timings are
+#: not compared (read times from `scaling`, which runs one run at a time)
+CONCURRENTLY_TIMED = ("accuracy/",)
 
 #: an iteration count agrees within this fraction of the old count (plus ITERATION_SLACK)
 ITERATION_BAND = 0.25
@@ -50,6 +64,13 @@ TABLE_TOLERANCES = {
     "shot_solve/gpu.csv": ("shot_solve", "tol"),
     "scaling/solve.csv": ("scaling", "solve_tol"),
 }
+
+
+def timed_concurrently(table: str) -> bool:
+    """Whether ``table``'s times were measured beside other workers (`CONCURRENTLY_TIMED`)."""
+    parts = table.split("/")
+    rel = "/".join(parts[1:] if parts[0] == "gpu" else parts)
+    return rel.startswith(CONCURRENTLY_TIMED)
 
 
 def is_iteration_count(column: str) -> bool:

@@ -73,12 +73,12 @@ def test_new_failures_missing_rows_and_timings(tmp_path):
     rows = _folder(tmp_path / "old")
     worse = [dict(r) for r in rows[:2]]
     worse[0].update(status="unstable", reason="blew up at frame 3")
-    worse[1]["prepare_s"] = 4.0  # x2 slower
+    worse[1]["prepare_s"] = 5.0  # x2.5 slower: beyond the noise of two idle runs (FACTOR)
     _folder(tmp_path / "new", rows=worse)
     r = compare_folders(tmp_path / "old", tmp_path / "new")
     assert r.same_machine and r.failures == ["study/runs.csv: label=m[a=1], n_vertices=255: unstable (blew up at frame 3)"]
     assert r.missing == ["study/runs.csv: label=m[a=2], n_vertices=255"]
-    assert r.slower == ["study/runs.csv: label=m[a=1], n_vertices=1000: prepare_s 2 -> 4 (x2.00)"]
+    assert r.slower == ["study/runs.csv: label=m[a=1], n_vertices=1000: prepare_s 2 -> 5 (x2.50)"]
     assert r.regressions == 3
     assert compare_folders(tmp_path / "old", tmp_path / "new", factor=3.0).slower == []
 
@@ -268,3 +268,29 @@ def test_a_table_is_missing_only_if_bench_writes_it(tmp_path):
     _table(tmp_path / "old", "study/other.csv", [SOLVE])
     p = _cli(tmp_path / "old", tmp_path / "new")
     assert p.returncode == 1 and "MISSING     table study/other.csv" in p.stdout, p.stdout
+
+
+def test_timings_within_the_measured_noise_pass_and_concurrent_tables_are_not_timed(tmp_path):
+    """Same machine: x1.66 (the noise measured between two idle runs) is not listed, x2.5 is a
+    regression; the accuracy tables' times (measured beside another worker) are not compared."""
+    import json
+
+    import pandas as pd
+
+    from lungbench.harness.compare import compare_folders
+    from lungbench.harness.compare_rules import FACTOR
+
+    assert 1.66 < FACTOR < 2.5
+    for side, scale in (("old", 1.0), ("new", None)):
+        for study, table in (("scaling", "ladder.csv"), ("accuracy", "summary.csv")):
+            folder = tmp_path / side / study
+            folder.mkdir(parents=True, exist_ok=True)
+            rows = [{"label": "fem", "n_vertices": 255, "status": "ok", "prepare_s": 0.045},
+                    {"label": "mass_spring", "n_vertices": 1000, "status": "ok", "prepare_s": 0.35}]
+            if side == "new":
+                rows[0]["prepare_s"], rows[1]["prepare_s"] = 0.075, 0.35 * 2.5
+            pd.DataFrame(rows).to_csv(folder / table, index=False)
+        (tmp_path / side / "metadata.json").write_text(json.dumps({"cpu": "same", "cpu_count": 2, "gpu": ""}))
+    result = compare_folders(tmp_path / "old", tmp_path / "new")
+    assert [s.split(":")[0] for s in result.slower] == ["scaling/ladder.csv"]
+    assert "prepare_s 0.35 -> 0.875 (x2.50)" in result.slower[0] and result.regressions == 1
