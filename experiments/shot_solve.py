@@ -111,7 +111,7 @@ def _cpu_rows(cfg: dict, n: int) -> list[dict]:
 def _gpu_rows(cfg: dict, n: int, last_cg: dict, systems: dict) -> list[dict]:
     """The CG baselines and AMG-CG with CuPy's operations at ``n`` vertices, both ρ; each system
     and its hierarchy are kept in ``systems`` for `_fused_rows`."""
-    from lungbench.numerics import amg
+    from lungbench.numerics import amg, amg_shot
     from lungbench.numerics.kernels import southwell_warp
 
     device = cfg["device"]
@@ -130,7 +130,7 @@ def _gpu_rows(cfg: dict, n: int, last_cg: dict, systems: dict) -> list[dict]:
                     c = southwell_warp.solve("cg", mesh.adjacency, strain, rho, "normalized", cfg["tol"], device)
                     iterations, seconds, residual = c.iterations, c.seconds, c.residual
                 else:
-                    iterations, seconds, residual = _cupy_cg(K, t, E, cfg["tol"])
+                    iterations, seconds, residual = amg_shot.cupy_cg(K, t, E, cfg["tol"])
             except Exception as exc:  # noqa: BLE001 - a failing solve is a row, not a crash
                 rows.append(_row(n, rho_kind, rho, device, solver, status="failed", reason=f"{type(exc).__name__}: {exc}"))
                 continue
@@ -242,35 +242,6 @@ def _fused_check_failed() -> str | None:
     from lungbench.numerics.kernels import csr_cupy
 
     return csr_cupy.check_in_child()
-
-
-def _cupy_cg(K, t, E, tol: float) -> tuple[int, float, float]:
-    """CuPy's CG on the symmetrized system, tightened (like the host CG) until the shooting
-    residual max|f + Eᵀ shot − shot| / f is below ``tol``; iterations and seconds summed over
-    the tightenings."""
-    import inspect
-
-    import cupy as cp
-    import cupyx.scipy.sparse as csp
-    import cupyx.scipy.sparse.linalg as cspla
-
-    keyword = "rtol" if "rtol" in inspect.signature(cspla.cg).parameters else "tol"
-    Kd, b = csp.csr_matrix(K), cp.asarray(np.ones(len(t)) / t)
-    cspla.cg(Kd, b, maxiter=5, **{keyword: 1e-3})  # warm-up: compile CuPy's kernels
-    x, count, seconds, relative, residual = cp.zeros_like(b), [0], 0.0, tol, np.inf
-    for _ in range(6):
-        cp.cuda.Device().synchronize()
-        t0 = time.perf_counter()
-        x, _ = cspla.cg(Kd, b, x0=x, atol=0.0, maxiter=200_000, callback=lambda xk: count.__setitem__(0, count[0] + 1),
-                        **{keyword: relative})
-        cp.cuda.Device().synchronize()
-        seconds += time.perf_counter() - t0
-        shot = t * cp.asnumpy(x)
-        residual = float(np.abs(1.0 + E.T @ shot - shot).max())
-        if residual <= tol:
-            break
-        relative /= 10.0
-    return count[0], seconds, residual
 
 
 def run(cfg: dict, out: Path, progress=None, gpu: bool = False) -> None:

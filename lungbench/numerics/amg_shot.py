@@ -111,3 +111,32 @@ def solve_amg(K: sp.csr_matrix, t: np.ndarray, E: sp.csr_matrix, adjacency: sp.c
     cycle = default_cycle(device)
     result = pcg_shot(hierarchy, K, t, E, force=force, tol=tol, cycle=cycle)
     return result, int(result.iterations * hierarchy.work_per_iteration(cycle))
+
+
+def cupy_cg(K, t, E, tol: float) -> tuple[int, float, float]:
+    """CuPy's CG on the symmetrized system, tightened (like the host CG) until the shooting
+    residual max|f + Eᵀ shot − shot| / f is below ``tol``; iterations and seconds summed over
+    the tightenings."""
+    import inspect
+
+    import cupy as cp
+    import cupyx.scipy.sparse as csp
+    import cupyx.scipy.sparse.linalg as cspla
+
+    keyword = "rtol" if "rtol" in inspect.signature(cspla.cg).parameters else "tol"
+    Kd, b = csp.csr_matrix(K), cp.asarray(np.ones(len(t)) / t)
+    cspla.cg(Kd, b, maxiter=5, **{keyword: 1e-3})  # warm-up: compile CuPy's kernels
+    x, count, seconds, relative, residual = cp.zeros_like(b), [0], 0.0, tol, np.inf
+    for _ in range(6):
+        cp.cuda.Device().synchronize()
+        t0 = time.perf_counter()
+        x, _ = cspla.cg(Kd, b, x0=x, atol=0.0, maxiter=200_000, callback=lambda xk: count.__setitem__(0, count[0] + 1),
+                        **{keyword: relative})
+        cp.cuda.Device().synchronize()
+        seconds += time.perf_counter() - t0
+        shot = t * cp.asnumpy(x)
+        residual = float(np.abs(1.0 + E.T @ shot - shot).max())
+        if residual <= tol:
+            break
+        relative /= 10.0
+    return count[0], seconds, residual
