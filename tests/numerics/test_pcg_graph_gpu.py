@@ -4,12 +4,9 @@ against the matrices it reads. Needs CuPy and a CUDA device (skipped otherwise).
 import numpy as np
 import pytest
 
-cp = pytest.importorskip("cupy")
-try:
-    _HAS_DEVICE = cp.cuda.runtime.getDeviceCount() > 0
-except Exception:  # noqa: BLE001 - no driver: no device
-    _HAS_DEVICE = False
-pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not _HAS_DEVICE, reason="needs a CUDA device")]
+from helpers.devices import cupy_module
+
+cp, pytestmark = cupy_module()
 
 
 def _shot_system(n=16000, one_minus_rho=1e-5):

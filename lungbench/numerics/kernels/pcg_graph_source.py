@@ -65,6 +65,12 @@ __device__ double block_max(double v, double* shared) {
     return shared[0];
 }
 
+__device__ double sum_of_partials(const int blocks, const double* __restrict__ partial, double* shared) {
+    double s = 0.0;  // one block: a strided sum a thread, then the fixed tree
+    for (int k = threadIdx.x; k < blocks; k += THREADS) s += partial[k];
+    return block_sum(s, shared);
+}
+
 extern "C" __global__ void scale(const int n, const double* __restrict__ w, const double* __restrict__ b,
                                  double* __restrict__ out, const int* __restrict__ done) {
     if (*done) return;
@@ -101,9 +107,7 @@ extern "C" __global__ void cg_alpha(const int blocks, const double* __restrict__
                                     const int* __restrict__ done) {
     __shared__ double shared[THREADS];
     if (*done) return;
-    double s = 0.0;
-    for (int k = threadIdx.x; k < blocks; k += THREADS) s += partial[k];
-    s = block_sum(s, shared);
+    const double s = sum_of_partials(blocks, partial, shared);
     if (threadIdx.x == 0) scalars[1] = scalars[0] / s;  // scalars: rz, alpha, beta
 }
 
@@ -146,9 +150,7 @@ extern "C" __global__ void cg_beta(const int blocks, const double* __restrict__ 
                                    const int* __restrict__ done) {
     __shared__ double shared[THREADS];
     if (*done) return;
-    double s = 0.0;
-    for (int k = threadIdx.x; k < blocks; k += THREADS) s += partial[k];
-    s = block_sum(s, shared);
+    const double s = sum_of_partials(blocks, partial, shared);
     if (threadIdx.x == 0) {
         scalars[2] = s / scalars[0];
         scalars[0] = s;
@@ -158,9 +160,7 @@ extern "C" __global__ void cg_beta(const int blocks, const double* __restrict__ 
 // rz = r . z from its partial sums, at the start (one block)
 extern "C" __global__ void cg_first_rz(const int blocks, const double* __restrict__ partial, double* scalars) {
     __shared__ double shared[THREADS];
-    double s = 0.0;
-    for (int k = threadIdx.x; k < blocks; k += THREADS) s += partial[k];
-    s = block_sum(s, shared);
+    const double s = sum_of_partials(blocks, partial, shared);
     if (threadIdx.x == 0) scalars[0] = s;
 }
 
