@@ -71,17 +71,12 @@ class _DeviceCsr:
 
     def __init__(self, M, value: str):
         import cupy as cp
-        import scipy.sparse as sp
 
         M = M.to_cupy() if hasattr(M, "to_cupy") else M  # a FusedCsr: its CuPy CSR (no copy)
-        if isinstance(M, sp.spmatrix):
-            indptr, indices, data = M.indptr, M.indices, M.data
-        else:
-            indptr, indices, data = M.indptr, M.indices, M.data
-        self.shape, self.nnz = M.shape, int(M.nnz)
-        self.indptr = cp.ascontiguousarray(cp.asarray(indptr), dtype=cp.int32)
-        self.indices = cp.ascontiguousarray(cp.asarray(indices), dtype=cp.int32)
-        self.data = cp.ascontiguousarray(cp.asarray(data), dtype=cp.float32 if value == "f32" else cp.float64)
+        self.shape, self.nnz = M.shape, int(M.nnz)  # a SciPy or CuPy CSR matrix
+        self.indptr = cp.ascontiguousarray(cp.asarray(M.indptr), dtype=cp.int32)
+        self.indices = cp.ascontiguousarray(cp.asarray(M.indices), dtype=cp.int32)
+        self.data = cp.ascontiguousarray(cp.asarray(M.data), dtype=cp.float32 if value == "f32" else cp.float64)
         warp = self.nnz > WARP_ROW_MIN_MEAN * max(self.shape[0], 1)
         self.kernel = f"csr_step{'_warp' if warp else ''}_{value}"
         self.threads = 32 * self.shape[0] if warp else self.shape[0]
