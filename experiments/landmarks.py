@@ -9,6 +9,7 @@ installed copy without them writes no rows and its report section says why.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import sys
@@ -134,13 +135,20 @@ def _jobs(cfg: dict) -> list[tuple]:
     return jobs
 
 
+@functools.lru_cache(maxsize=2)
+def _case_lung(folder: str, index: int):
+    """``(case, lung, its mesh)``, read once a process for the jobs of the same lung (in the order
+    of `_jobs` a lung's jobs come together)."""
+    case = read_case(Path(folder))
+    lung = case.lungs[index]
+    return case, lung, lung.load_mesh()
+
+
 def _job(kind: str, folder: str, index: int, method: str, params: dict, options: dict):
     """One step (`_jobs`): a lung's baseline rows, or (cached) the rows of a method on it, of the
     given-EI methods on it, or the row of a method's deep breath. Module-level, so a worker
     process can run it."""
-    case = read_case(Path(folder))
-    lung = case.lungs[index]
-    mesh = lung.load_mesh()
+    case, lung, mesh = _case_lung(folder, index)
     sets = options["sets"]
     if kind == "deep":
         schedule = deep_schedule(options["deep_fps"])
